@@ -1,0 +1,160 @@
+"""The exported model's manifest: what the runtime needs to know, torch-free.
+
+``manifest.json`` sits beside the three ONNX graphs. It names every graph's inputs
+and outputs (symbolic batch axis ``"batch"``), the temporal mode and history spacing
+the model was trained with, the camera rig order, image size and normalisation,
+the coordinate conventions, the hashes of every file and of the weights, the parity
+measured at export, and the tool versions used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+MANIFEST_NAME = "manifest.json"
+FORMAT_VERSION = 1
+GRAPH_NAMES = ("image_stage", "bev_stage", "head")
+CUSTOM_DOMAIN = "ai.resworld"
+
+CONVENTIONS = {
+    "ego_frame": "x forward, y left, z up, metres; poses are ego-to-global 4x4",
+    "camera_frame": "OpenCV: x right, y down, z forward; cam_to_ego maps camera to ego",
+    "planning_frame": "x right, y forward (nuScenes LIDAR_TOP axes), ego origin, metres",
+    "trajectory": "per-step offsets in the planning frame, one step = step_s seconds",
+    "bev_grid": "rows follow ego y (left) over y_range, columns ego x (forward) over x_range",
+    "images": "uint8 RGB, layout (batch, camera, height, width, 3)",
+    "frames": "history order [t, t-1, ..., t-k]",
+    "commands": "0 right, 1 left, 2 straight",
+}
+
+
+class ManifestError(ValueError):
+    """The model directory or its manifest is unusable."""
+
+
+class HashMismatchError(ManifestError):
+    """A file's sha256 differs from the one the manifest recorded."""
+
+
+@dataclass
+class TensorSpec:
+    name: str
+    dtype: str  # numpy dtype name: float32, int64, uint8
+    shape: list[int | str]  # "batch" marks the dynamic batch axis
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TensorSpec":
+        return cls(name=data["name"], dtype=data["dtype"], shape=list(data["shape"]))
+
+
+@dataclass
+class GraphSpec:
+    file: str
+    sha256: str
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "GraphSpec":
+        return cls(
+            file=data["file"],
+            sha256=data["sha256"],
+            inputs=[TensorSpec.from_dict(t) for t in data["inputs"]],
+            outputs=[TensorSpec.from_dict(t) for t in data["outputs"]],
+        )
+
+
+@dataclass
+class Manifest:
+    """Everything the runtime reads about an exported model."""
+
+    model_name: str
+    model_version: str
+    config: dict[str, Any]
+    temporal_mode: str
+    num_frames: int
+    history_spacing_s: float
+    history_tolerance_s: float
+    step_s: float
+    cameras: list[str]
+    image_height: int
+    image_width: int
+    normalisation: dict[str, Any]
+    graphs: dict[str, GraphSpec]
+    opset: int
+    deform_op: str
+    weights_sha256: str
+    weights_source: str
+    trained: bool
+    custom_ops: dict[str, Any] | None = None
+    parity: dict[str, Any] = field(default_factory=dict)
+    versions: dict[str, str] = field(default_factory=dict)
+    conventions: dict[str, str] = field(default_factory=lambda: dict(CONVENTIONS))
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def model_hash(self) -> str:
+        """One short id for the whole export: hash over the graph hashes."""
+        joined = "".join(self.graphs[name].sha256 for name in GRAPH_NAMES)
+        return hashlib.sha256(joined.encode()).hexdigest()[:16]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def save(self, model_dir: str | Path) -> Path:
+        path = Path(model_dir) / MANIFEST_NAME
+        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+        return path
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Manifest":
+        if data.get("format_version") != FORMAT_VERSION:
+            raise ManifestError(
+                f"manifest format_version {data.get('format_version')!r} is not supported (expected {FORMAT_VERSION})"
+            )
+        try:
+            graphs = {name: GraphSpec.from_dict(data["graphs"][name]) for name in GRAPH_NAMES}
+            fields = {k: v for k, v in data.items() if k != "graphs"}
+            return cls(graphs=graphs, **fields)
+        except (KeyError, TypeError) as exc:
+            raise ManifestError(f"manifest is missing or has a malformed field: {exc}") from exc
+
+    @classmethod
+    def load(cls, model_dir: str | Path, verify: bool = True) -> "Manifest":
+        """Read ``manifest.json``; with ``verify`` check every graph's sha256."""
+        model_dir = Path(model_dir)
+        path = model_dir / MANIFEST_NAME
+        if not path.is_file():
+            raise ManifestError(f"no {MANIFEST_NAME} in {model_dir}")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ManifestError(f"{path} is not valid JSON: {exc}") from exc
+        manifest = cls.from_dict(data)
+        if verify:
+            manifest.verify(model_dir)
+        return manifest
+
+    def verify(self, model_dir: str | Path) -> None:
+        for name, graph in self.graphs.items():
+            file = Path(model_dir) / graph.file
+            if not file.is_file():
+                raise ManifestError(f"graph {name!r}: file {graph.file} is missing")
+            digest = sha256_file(file)
+            if digest != graph.sha256:
+                raise HashMismatchError(
+                    f"graph {name!r}: {graph.file} has sha256 {digest[:12]}..., manifest says {graph.sha256[:12]}...; "
+                    "the file was changed after export"
+                )
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()

@@ -1,0 +1,123 @@
+"""ResWorld: the offline network as the composition of its three stages.
+
+The state_dict has the released top-level prefixes (``img_backbone``, ``img_neck``,
+``img_view_transformer``, ``pre_process_net``, ``img_bev_encoder_backbone``,
+``img_bev_encoder_neck``, ``pts_bbox_head``). The stage modules (``image_stage``,
+``bev_stage``, ``head``) share those submodules, so the service's stage-by-stage
+path and :meth:`ResWorld.forward` run one code.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from model.bev_stage import BevStage
+from model.config import ResWorldConfig
+from model.head import HeadOutputs, ResWorldHead
+from model.image_stage import ImageStage
+
+
+def rigid_inverse(t: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid (..., 4, 4) transforms: [R^T, -R^T t]."""
+    rot = t[..., :3, :3].transpose(-1, -2)
+    out = torch.zeros_like(t)
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = -(rot @ t[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def frame_transforms(ego_to_global: torch.Tensor, cam_to_ego: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per frame: frame ego -> current ego (B, T, 4, 4) and camera -> current ego (B, T, N, 4, 4).
+
+    Computed in float64 (released code), returned as float32.
+    """
+    poses = ego_to_global.to(torch.float64)
+    rel = rigid_inverse(poses[:, :1]) @ poses  # inv(E_t) @ E_f
+    cams = rel[:, :, None] @ cam_to_ego.to(torch.float64)
+    return rel.to(torch.float32), cams.to(torch.float32)
+
+
+class ResWorld(nn.Module):
+    """The planner. ``forward`` takes k + 1 frames; the stages take one frame each.
+
+    Args:
+        cfg: network config (``model.config``).
+    """
+
+    def __init__(self, cfg: ResWorldConfig):
+        super().__init__()
+        self.cfg = cfg
+        image, bev = ImageStage(cfg), BevStage(cfg)
+        self.img_backbone = image.img_backbone
+        self.img_neck = image.img_neck
+        self.img_view_transformer = image.img_view_transformer
+        self.pre_process_net = bev.pre_process_net
+        self.img_bev_encoder_backbone = bev.img_bev_encoder_backbone
+        self.img_bev_encoder_neck = bev.img_bev_encoder_neck
+        self.pts_bbox_head = ResWorldHead(cfg)
+        # Stage wrappers share the submodules above; kept out of _modules so that
+        # the state_dict has each parameter once, under its released name.
+        object.__setattr__(self, "image_stage", image)
+        object.__setattr__(self, "bev_stage", bev)
+
+    @property
+    def head(self) -> ResWorldHead:
+        return self.pts_bbox_head
+
+    def train(self, mode: bool = True) -> "ResWorld":
+        super().train(mode)
+        self.image_stage.training = mode
+        self.bev_stage.training = mode
+        return self
+
+    def _apply(self, fn, recurse: bool = True):
+        # keep the stages' own (non-persistent) buffers on the same device/dtype
+        super()._apply(fn, recurse)
+        self.image_stage._apply(fn, recurse=False)
+        self.bev_stage._apply(fn, recurse=False)
+        return self
+
+    def encode_frames(
+        self,
+        images: torch.Tensor,  # (B, T, N, H, W, 3) uint8
+        intrinsics: torch.Tensor,  # (B, T, N, 3, 3)
+        cam_to_ego: torch.Tensor,  # (B, T, N, 4, 4)
+        post_rot: torch.Tensor,  # (B, T, N, 3, 3)
+        post_tran: torch.Tensor,  # (B, T, N, 3)
+        ego_to_global: torch.Tensor,  # (B, T, 4, 4) float64
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Image and bev stages for every frame -> bev (B, T, E, Hb, Wb), depth (B, T, N, D, Hf, Wf), frame_to_current."""
+        b, t = images.shape[:2]
+        flags = self.cfg.flags
+        frame_to_current, cam_to_current = frame_transforms(ego_to_global, cam_to_ego)
+        # released quirk: the camera vector uses the current frame's extrinsics for every frame
+        cam_vec = cam_to_ego[:, :1].expand_as(cam_to_ego) if flags.camera_vector == "key" else cam_to_ego
+        target = cam_to_current if flags.temporal_mode == "project" else cam_to_ego
+
+        def flat(x: torch.Tensor) -> torch.Tensor:
+            return x.reshape(b * t, *x.shape[2:])
+
+        img = self.image_stage(flat(images), flat(intrinsics), flat(cam_vec), flat(post_rot), flat(post_tran))
+        bev = self.bev_stage(img.frustum, flat(intrinsics), flat(target), flat(post_rot), flat(post_tran)).bev
+        return bev.reshape(b, t, *bev.shape[1:]), img.depth.reshape(b, t, *img.depth.shape[1:]), frame_to_current
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        post_rot: torch.Tensor,
+        post_tran: torch.Tensor,
+        ego_to_global: torch.Tensor,
+        can_bus: torch.Tensor,  # (B, T, 18)
+        command: torch.Tensor,  # (B,) int64
+    ) -> HeadOutputs:
+        bev, _, frame_to_current = self.encode_frames(images, intrinsics, cam_to_ego, post_rot, post_tran, ego_to_global)
+        warp = frame_to_current if self.cfg.flags.temporal_mode == "warp" else None
+        return self.head(bev, can_bus, command, warp)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

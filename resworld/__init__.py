@@ -1,0 +1,3 @@
+"""ResWorld Serve: shared conventions and the ``resworld`` command line."""
+
+__version__ = "0.1.0"

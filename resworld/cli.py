@@ -1,0 +1,51 @@
+"""The ``resworld`` command line.
+
+Each subcommand lives beside the code it drives, in a module that defines
+``add_arguments(parser)`` and ``run(args) -> int``. Only the chosen subcommand's
+module is imported, so ``resworld serve`` never imports torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "model-info": ("model.cli_info", "state_dict entry and parameter counts of a config"),
+    "convert-checkpoint": ("model.cli_convert", "convert an authors' .pth checkpoint to safetensors"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    lines = "\n".join(f"  {name:<20} {text}" for name, (_, text) in SUBCOMMANDS.items())
+    return argparse.ArgumentParser(
+        prog="resworld",
+        description="ResWorld Serve: export, serve and load-test the ResWorld planner.",
+        epilog=f"subcommands:\n{lines}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
+        parser = _top_parser()
+        if argv and argv[0] not in ("-h", "--help"):
+            parser.print_usage(sys.stderr)
+            print(f"resworld: unknown subcommand {argv[0]!r}", file=sys.stderr)
+            return 2
+        parser.print_help()
+        return 0 if argv else 2
+    name = argv[0]
+    module_name, text = SUBCOMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"resworld {name}", description=text)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
