@@ -89,19 +89,19 @@ class ResWorld(nn.Module):
         ego_to_global: torch.Tensor,  # (B, T, 4, 4) float64
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Image and bev stages for every frame -> bev (B, T, E, Hb, Wb), depth (B, T, N, D, Hf, Wf), frame_to_current."""
-        b, t = images.shape[:2]
+        t = images.shape[1]
         flags = self.cfg.flags
         frame_to_current, cam_to_current = frame_transforms(ego_to_global, cam_to_ego)
-        # released quirk: the camera vector uses the current frame's extrinsics for every frame
-        cam_vec = cam_to_ego[:, :1].expand_as(cam_to_ego) if flags.camera_vector == "key" else cam_to_ego
-        target = cam_to_current if flags.temporal_mode == "project" else cam_to_ego
-
-        def flat(x: torch.Tensor) -> torch.Tensor:
-            return x.reshape(b * t, *x.shape[2:])
-
-        img = self.image_stage(flat(images), flat(intrinsics), flat(cam_vec), flat(post_rot), flat(post_tran))
-        bev = self.bev_stage(img.frustum, flat(intrinsics), flat(target), flat(post_rot), flat(post_tran)).bev
-        return bev.reshape(b, t, *bev.shape[1:]), img.depth.reshape(b, t, *img.depth.shape[1:]), frame_to_current
+        bevs, depths = [], []
+        # one stage call per frame, exactly as the service runs them on a stream
+        for f in range(t):
+            # released quirk: the camera vector uses the current frame's extrinsics for every frame
+            cam_vec = cam_to_ego[:, 0] if flags.camera_vector == "key" else cam_to_ego[:, f]
+            target = cam_to_current[:, f] if flags.temporal_mode == "project" else cam_to_ego[:, f]
+            img = self.image_stage(images[:, f], intrinsics[:, f], cam_vec, post_rot[:, f], post_tran[:, f])
+            bevs.append(self.bev_stage(img.frustum, intrinsics[:, f], target, post_rot[:, f], post_tran[:, f]).bev)
+            depths.append(img.depth)
+        return torch.stack(bevs, 1), torch.stack(depths, 1), frame_to_current
 
     def forward(
         self,

@@ -1,0 +1,166 @@
+"""Checkpoints: our safetensors files and the authors' ``.pth`` files.
+
+Ours: a safetensors file of the state_dict with the config (JSON) in its metadata,
+so a file alone rebuilds the model. Theirs: the MEGVII EMA container
+``{'epoch', 'state_dict', 'updates'}`` (or mmcv's ``{'meta', 'state_dict',
+'optimizer'}``), read with ``torch.load(weights_only=True)``: tensors and plain
+containers only, never arbitrary pickled objects.
+
+:func:`checkpoint_filter_fn` is the one place a foreign state_dict is converted:
+unwrap, strip prefixes, rename by table, compare every key and shape.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from model.config import ResWorldConfig
+from model.network import ResWorld
+
+FORMAT = "resworld-serve/1"
+
+# Prefixes stripped from every key: the DDP wrapper of a non-EMA training checkpoint.
+STRIP_PREFIXES = ("module.",)
+# (old prefix, new prefix) renames applied after stripping. Our module tree mirrors
+# the released one key for key, so the table is empty; a layout change goes here.
+RENAMES: tuple[tuple[str, str], ...] = ()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be read or does not fit the model."""
+
+
+@dataclass
+class ConversionReport:
+    """What did not line up between a foreign state_dict and the model."""
+
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
+    renamed: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.unexpected or self.mismatched)
+
+    def lines(self) -> list[str]:
+        out = [f"renamed {a} -> {b}" for a, b in self.renamed]
+        out += [f"missing    {k}" for k in self.missing]
+        out += [f"unexpected {k}" for k in self.unexpected]
+        out += [f"mis-shaped {k}: checkpoint {list(s)} vs model {list(d)}" for k, s, d in self.mismatched]
+        return out
+
+
+def _rename(key: str) -> str:
+    for prefix in STRIP_PREFIXES:
+        if key.startswith(prefix):
+            key = key[len(prefix):]
+    for old, new in RENAMES:
+        if key.startswith(old):
+            key = new + key[len(old):]
+    return key
+
+
+def checkpoint_filter_fn(
+    state_dict: dict[str, torch.Tensor], model: torch.nn.Module
+) -> tuple[dict[str, torch.Tensor], ConversionReport]:
+    """Map a foreign state_dict onto ``model``'s keys; report every difference."""
+    target = model.state_dict()
+    report = ConversionReport()
+    out: dict[str, torch.Tensor] = {}
+    for key, value in state_dict.items():
+        if not isinstance(value, torch.Tensor):
+            raise CheckpointError(f"entry {key!r} is a {type(value).__name__}, not a tensor")
+        new = _rename(key)
+        if new != key:
+            report.renamed.append((key, new))
+        if new not in target:
+            report.unexpected.append(key)
+            continue
+        if tuple(value.shape) != tuple(target[new].shape):
+            report.mismatched.append((new, tuple(value.shape), tuple(target[new].shape)))
+            continue
+        out[new] = value.to(target[new].dtype)
+    report.missing = [k for k in target if k not in out and k not in {m for m, _, _ in report.mismatched}]
+    return out, report
+
+
+def read_authors_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
+    """The state_dict of an authors' ``.pth`` (EMA or mmcv container), safely unpickled."""
+    try:
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError and friends
+        raise CheckpointError(f"{path}: not a tensors-only checkpoint ({exc})") from exc
+    if isinstance(obj, dict) and "state_dict" in obj:
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: expected a dict with 'state_dict', got {type(obj).__name__}")
+    return obj
+
+
+def convert_authors_checkpoint(
+    src: str | Path, dst: str | Path, cfg: ResWorldConfig, allow_partial: bool = False
+) -> ConversionReport:
+    """Convert an authors' checkpoint to ours; strict unless ``allow_partial``."""
+    model = ResWorld(cfg)
+    converted, report = checkpoint_filter_fn(read_authors_checkpoint(src), model)
+    if not report.ok and not allow_partial:
+        raise CheckpointError("checkpoint does not fit the model:\n  " + "\n  ".join(report.lines()))
+    model.load_state_dict(converted, strict=not allow_partial)
+    save_checkpoint(model, dst, source=f"converted from {Path(src).name}")
+    return report
+
+
+def state_dict_sha256(state_dict: dict[str, torch.Tensor]) -> str:
+    """Hash of every tensor's bytes in key order (independent of the file format)."""
+    digest = hashlib.sha256()
+    for key in sorted(state_dict):
+        tensor = state_dict[key].detach().cpu().contiguous()
+        digest.update(key.encode())
+        digest.update(str(tensor.dtype).encode())
+        digest.update(tensor.numpy().tobytes() if tensor.dtype != torch.bfloat16 else tensor.view(torch.int16).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def save_checkpoint(model: ResWorld, path: str | Path, **metadata: str) -> Path:
+    """Write the state_dict as safetensors with the config embedded."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    meta = {"format": FORMAT, "config": model.cfg.to_json(), **{k: str(v) for k, v in metadata.items()}}
+    save_file(tensors, str(path), metadata=meta)
+    return path
+
+
+def read_checkpoint(path: str | Path) -> tuple[ResWorldConfig, dict[str, torch.Tensor], dict[str, str]]:
+    """Config, state_dict and metadata of one of our safetensors checkpoints."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            meta = handle.metadata() or {}
+            tensors = {k: handle.get_tensor(k) for k in handle.keys()}
+    except Exception as exc:  # safetensors raises its own error types
+        raise CheckpointError(f"{path}: not a safetensors file ({exc})") from exc
+    if meta.get("format") != FORMAT or "config" not in meta:
+        raise CheckpointError(f"{path}: no ResWorld config in the metadata (format {meta.get('format')!r})")
+    return ResWorldConfig.from_json(meta["config"]), tensors, meta
+
+
+def load_checkpoint(path: str | Path) -> tuple[ResWorldConfig, ResWorld]:
+    """Rebuild the model a checkpoint describes and load it strictly (eval mode)."""
+    cfg, tensors, _ = read_checkpoint(path)
+    model = ResWorld(cfg)
+    result = model.load_state_dict(tensors, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise CheckpointError(
+            f"{path}: missing {result.missing_keys[:5]}..., unexpected {result.unexpected_keys[:5]}..."
+        )
+    return cfg, model.eval()
