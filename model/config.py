@@ -176,6 +176,9 @@ class Flags:
         use_fgtr: FGTR refinement. Off: the final trajectory equals the prior.
         future_supervision: train-time L1 on B_future against the next frame's BEV
             (the paper's ablation; off in the paper's model).
+        ego_status: the paper's "+ ego status" variant ("in planner", as BEVPlanner):
+            the current frame's CAN-bus vector is embedded and added to the waypoint
+            queries. Off in the released model (its state_dict has no such keys).
     """
 
     temporal_mode: TemporalMode = "project"
@@ -185,6 +188,7 @@ class Flags:
     use_tr_world: bool = True
     use_fgtr: bool = True
     future_supervision: bool = False
+    ego_status: bool = False
 
 
 @dataclass(frozen=True)

@@ -104,6 +104,8 @@ class ResWorldHead(nn.Module):
         self.col_attn = DeformableAttention(e, hc.num_heads, hc.num_points)
         self.action_mln = MLN(e, 2 * hc.fut_steps)
         self.positional_encoding = LearnedPositionalEncoding(e // 2, rows, cols)
+        if cfg.flags.ego_status:
+            self.ego_status_mlp = Mlp(hc.can_bus_dims, e, e)
 
     def reference_points(self, waypoints: torch.Tensor) -> torch.Tensor:
         """Absolute planning-frame waypoints (B, Q, 2) -> normalised BEV (column, row) in [0, 1].
@@ -159,6 +161,8 @@ class ResWorldHead(nn.Module):
         way = self.way_point.weight
         way_pos = way[:, None, :e].expand(-1, b, -1)  # positional half first here (H11)
         way_q = way[:, None, e:].expand(-1, b, -1)
+        if cfg.flags.ego_status:  # "+ ego status": current CAN-bus vector joins every query
+            way_q = way_q + self.ego_status_mlp(can_bus[:, 0])[None]
         queries = self.way_decoder(way_q, query_pos=way_pos, memory=tokens, key_pos=tokens_pos)  # (Q, B, E)
         prior = self.init_ego_fut_decoder(queries).transpose(0, 1).reshape(b, hc.num_modes, hc.fut_steps, 2)
 
