@@ -12,8 +12,6 @@ from pathlib import Path
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-SESSION_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,128}$"
-
 
 class Settings(BaseSettings):
     """Configuration of one service process.

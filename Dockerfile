@@ -1,0 +1,44 @@
+# ResWorld Serve: multi-stage image.
+#   build:   docker build -t resworld-serve .
+#   run:     docker run -p 8000:8000 resworld-serve
+# Stage 1 exports the shipped weights to ONNX (needs torch); stage 2 is the runtime
+# (onnxruntime, FastAPI; no torch) with the exported model baked in.
+
+FROM python:3.11-slim AS export
+WORKDIR /src
+# CPU wheels of torch; the default index would bring a multi-GB CUDA build
+RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+COPY pyproject.toml README.md ./
+COPY resworld resworld
+COPY model model
+COPY export export
+COPY service service
+COPY clients clients
+COPY bench bench
+COPY weights weights
+RUN pip install --no-cache-dir '.[train,serve]' \
+ && if [ -f weights/tiny.safetensors ]; then \
+      resworld export --config tiny --checkpoint weights/tiny.safetensors --out /model; \
+    else \
+      resworld export --config tiny --random-init --seed 0 --out /model; \
+    fi
+
+FROM python:3.11-slim AS runtime
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY resworld resworld
+COPY model model
+COPY export export
+COPY service service
+COPY clients clients
+COPY bench bench
+RUN pip install --no-cache-dir '.[serve]' \
+ && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
+ && useradd --create-home --uid 10001 resworld
+COPY --from=export --chown=resworld:resworld /model /model
+USER resworld
+ENV RESWORLD_MODEL_DIR=/model RESWORLD_HOST=0.0.0.0 RESWORLD_PORT=8000
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
+  CMD python -c "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"
+CMD ["resworld", "serve", "--model-dir", "/model", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,0 +1,317 @@
+"""A scene: one seeded world, its traffic run, and the frames the rig sees.
+
+``Scene.generate(seed)`` builds the road map, buildings, parked vehicles, traffic
+lights, pedestrians and a fleet of moving vehicles whose vehicle 0 is the ego, then
+runs the traffic for ``warmup_s + duration_s`` at 12 Hz. Frames are rendered on
+demand at any tick: ``rate="keyframe"`` gives one every 0.5 s (ticks 0, 6, 12, ...),
+``rate="12hz"`` every tick of the same run, so both streams show the same scene.
+
+Ground truth per frame follows the released planner's conventions
+(``resworld.geometry``): the future is 6 steps of 0.5 s as per-step offsets in the
+planning frame (x right, y forward) of the current ego, the command comes from it by
+the released rule, and agent boxes for the collision metric are given at the same
+future steps in the same frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from resworld.geometry import can_bus_row, command_from_future, ego_xy_to_planning, rigid_inverse
+
+from .camera import CameraRig
+from .config import FUTURE_STEPS, TICK_RATE_HZ, TICKS_PER_KEYFRAME, RenderConfig, WorldConfig, ticks_per_frame
+from .population import (
+    AGENT_PEDESTRIAN,
+    AGENT_VEHICLE,
+    STYLE_VEHICLE,
+    Boxes,
+    Pedestrians,
+    place_buildings,
+    place_parked,
+    sample_vehicle_colours,
+    sample_vehicle_sizes,
+)
+from .render import Renderer, default_sun
+from .roads import RoadMap, wrap_angle
+from .routes import build_route
+from .traffic import Fleet, IdmParams, TrafficLights, TrafficLog, simulate
+
+# Ego body (the collision metric's ego rectangle) and where its centre sits relative to
+# the ego frame origin (rear axle, on the ground).
+EGO_SIZE_M = (4.084, 1.85, 1.56)
+EGO_CENTRE_AHEAD_M = 1.4
+AGENT_RANGE_M = 50.0  # agents within this square (planning frame) get boxes
+SPAWN_CLEARANCE_M = 12.0
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """Everything the model, the service and the metrics need for one frame.
+
+    Shapes use N cameras (rig order), H x W pixels, A agents (those within
+    ``AGENT_RANGE_M`` of the ego at this frame, in a fixed per-scene id order).
+    Frames: ego = x forward, y left, z up; planning = x right, y forward; metres.
+    """
+
+    scene_id: str
+    index: int  # position in the stream at the chosen rate
+    timestamp: float  # seconds since the scene start
+    tick: int  # 1/12 s ticks since the scene start
+    is_keyframe: bool  # tick is a multiple of 6 (a 2 Hz keyframe)
+    camera_names: tuple[str, ...]
+    images: np.ndarray  # (N, H, W, 3) uint8 RGB
+    depth: np.ndarray  # (N, H, W) float32, metres along camera z, 0 = sky
+    intrinsics: np.ndarray  # (N, 3, 3) float32, pixels, for the image as rendered
+    cam_to_ego: np.ndarray  # (N, 4, 4) float64, OpenCV camera -> ego
+    post_rot: np.ndarray  # (N, 3, 3) float32, identity
+    post_tran: np.ndarray  # (N, 3) float32, zeros
+    ego_to_global: np.ndarray  # (4, 4) float64
+    ego_status: np.ndarray  # (9,) float64: accel xyz (m/s^2), rotation rate xyz (rad/s), velocity xyz (m/s), ego axes
+    can_bus_row: np.ndarray  # (18,) float64, resworld.geometry.can_bus_row
+    command: int  # 0 right, 1 left, 2 straight (from gt_future)
+    gt_future: np.ndarray  # (6, 2) float64 per-step offsets, planning frame of this ego; 0 where invalid
+    gt_future_valid: np.ndarray  # (6,) bool, False past the scene end
+    agent_boxes: np.ndarray  # (6, A, 5) float64 [x, y, length, width, heading] per future step, planning frame
+    agent_valid: np.ndarray  # (6, A) bool
+    agent_class: np.ndarray  # (A,) int8: 0 vehicle, 1 pedestrian
+    agent_ids: np.ndarray  # (A,) int32, stable within the scene
+    agent_boxes_now: np.ndarray  # (A, 5) float64, the same boxes at this frame's time
+
+
+class Scene:
+    """A generated world and its traffic log; renders frames on demand.
+
+    Build with ``Scene.generate``. The constructor takes the already generated parts.
+    """
+
+    def __init__(self, scene_id: str, config: WorldConfig, road_map: RoadMap, buildings: Boxes, parked: Boxes,
+                 fleet: Fleet, fleet_colours: np.ndarray, log: TrafficLog, pedestrians: Pedestrians,
+                 ped_xy: np.ndarray, ped_heading: np.ndarray, sun: np.ndarray) -> None:
+        self.scene_id = scene_id
+        self.config = config
+        self.road_map = road_map
+        self.buildings = buildings
+        self.parked = parked
+        self.fleet = fleet
+        self.fleet_colours = fleet_colours
+        self.log = log
+        self.pedestrians = pedestrians
+        self._ped_xy, self._ped_heading = ped_xy, ped_heading  # (T, P, 2), (T, P)
+        self.sun = sun
+        self.num_ticks = log.s.shape[0]
+        n_moving = len(fleet.routes) - 1
+        self.agent_class = np.concatenate([
+            np.full(n_moving + len(parked), AGENT_VEHICLE), np.full(len(pedestrians.speed), AGENT_PEDESTRIAN)
+        ]).astype(np.int8)
+        self.agent_size = np.concatenate([fleet.size[1:], parked.size, pedestrians.size])  # (A, 3)
+        self._renderers: dict[RenderConfig, Renderer] = {}
+
+    # ------------------------------------------------------------------ building
+
+    @classmethod
+    def generate(cls, seed: int | Sequence[int], config: WorldConfig | None = None, duration_s: float = 20.0,
+                 scene_id: str | None = None) -> "Scene":
+        """Generate a world and run its traffic for ``duration_s`` seconds (after warm-up).
+
+        Args:
+            seed: an int or a sequence of ints (e.g. ``(dataset_seed, scene_index)``),
+                fed to ``numpy.random.SeedSequence``; equal seeds give equal scenes.
+            config: world configuration (defaults to ``WorldConfig()``).
+            duration_s: scene length; ticks run 0 .. round(duration_s * 12).
+        """
+        config = config or WorldConfig()
+        entropy = [int(seed)] if np.isscalar(seed) else [int(x) for x in seed]
+        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(entropy).spawn(7)]
+        r_map, r_build, r_park, r_light, r_fleet, r_ped, r_sun = streams
+        road_map = RoadMap(config, r_map)
+        buildings = place_buildings(road_map, r_build, config.building_fill)
+        parked = place_parked(road_map, r_park, config.num_parked)
+        lights = TrafficLights.generate(len(road_map.nodes), r_light, config)
+
+        scene_ticks = int(round(duration_s * TICK_RATE_HZ)) + 1
+        warmup_ticks = int(round(config.warmup_s * TICK_RATE_HZ))
+        horizon_s = config.warmup_s + duration_s + 1.0
+        fleet, s0, v0, colours = _spawn_fleet(road_map, r_fleet, config, horizon_s)
+        park = (parked.centre, parked.heading, parked.size[:, 0])
+        log = simulate(fleet, lights, park, s0, v0, warmup_ticks, scene_ticks)
+
+        pedestrians = Pedestrians.generate(road_map, r_ped, config)
+        times = (warmup_ticks + np.arange(scene_ticks)) / TICK_RATE_HZ
+        ped_xy, ped_heading = pedestrians.trajectories(road_map, times)
+        sun = default_sun(r_sun.uniform(0.0, 2 * np.pi), r_sun.uniform(0.6, 1.1))
+        name = scene_id if scene_id is not None else "scene-" + "-".join(str(x) for x in entropy)
+        return cls(name, config, road_map, buildings, parked, fleet, colours, log, pedestrians,
+                   ped_xy, ped_heading, sun)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def duration_s(self) -> float:
+        return (self.num_ticks - 1) / TICK_RATE_HZ
+
+    def frame_ticks(self, rate: str = "keyframe") -> np.ndarray:
+        """Ticks of the frames of a stream at ``rate`` ("keyframe" or "12hz")."""
+        return np.arange(0, self.num_ticks, ticks_per_frame(rate))
+
+    def num_frames(self, rate: str = "keyframe") -> int:
+        return len(self.frame_ticks(rate))
+
+    def ego_to_global(self, tick: int) -> np.ndarray:
+        """4x4 ego pose (rear axle on the ground, x forward) at ``tick``."""
+        xy, heading = self._fleet_pose(tick)
+        c, s = np.cos(heading[0]), np.sin(heading[0])
+        pose = np.eye(4)
+        pose[:2, :2] = [[c, -s], [s, c]]
+        pose[:2, 3] = xy[0] - EGO_CENTRE_AHEAD_M * np.array([c, s])
+        return pose
+
+    def ego_status(self, tick: int) -> np.ndarray:
+        """(9,) accel xyz, rotation rate xyz, velocity xyz in ego axes (no gravity in accel)."""
+        v = float(self.log.v[tick, 0])
+        a = float(self.log.a[tick, 0])
+        route = self.fleet.routes[0]
+        f = self.log.s[tick, 0] / 0.5
+        kappa = float(np.interp(f, np.arange(len(route.curvature)), route.curvature))
+        yaw_rate = v * kappa
+        return np.array([a, v * yaw_rate, 0.0, 0.0, 0.0, yaw_rate, v, 0.0, 0.0])
+
+    def agent_poses(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
+        """Global centre xy (A, 2) and heading (A,) of every agent (ego excluded) at ``tick``."""
+        xy, heading = self._fleet_pose(tick)
+        return (np.concatenate([xy[1:], self.parked.centre, self._ped_xy[tick]]),
+                np.concatenate([heading[1:], self.parked.heading, self._ped_heading[tick]]))
+
+    def boxes_at(self, tick: int) -> Boxes:
+        """Every box to render at ``tick``: buildings, parked and moving vehicles, pedestrians."""
+        xy, heading = self._fleet_pose(tick)
+        moving = Boxes(xy[1:], heading[1:], self.fleet.size[1:], self.fleet_colours[1:],
+                       np.full(len(heading) - 1, STYLE_VEHICLE, dtype=np.int8))
+        peds = self.pedestrians.boxes(self._ped_xy[tick], self._ped_heading[tick])
+        return Boxes.concat([self.buildings, self.parked, moving, peds])
+
+    def _fleet_pose(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
+        if not 0 <= tick < self.num_ticks:
+            raise IndexError(f"tick {tick} outside the scene (0..{self.num_ticks - 1})")
+        return self.fleet.pose(self.log.s[tick])
+
+    # ------------------------------------------------------------------ frames
+
+    def renderer(self, render: RenderConfig) -> Renderer:
+        """The (cached) renderer of this world for one render configuration."""
+        if render not in self._renderers:
+            rig = CameraRig(render.height, render.width, render.cameras)
+            self._renderers[render] = Renderer(rig, self.road_map, render, self.sun)
+        return self._renderers[render]
+
+    def frame(self, index: int, rate: str = "keyframe", render: RenderConfig | None = None) -> Frame:
+        """Frame ``index`` of the stream at ``rate``, rendered with ``render``."""
+        ticks = self.frame_ticks(rate)
+        if not 0 <= index < len(ticks):
+            raise IndexError(f"frame {index} outside the scene (0..{len(ticks) - 1} at {rate})")
+        return self.frame_at_tick(int(ticks[index]), index=index, render=render)
+
+    def frames(self, rate: str = "keyframe", render: RenderConfig | None = None) -> Iterator[Frame]:
+        """All frames of the stream at ``rate``, in time order."""
+        for i in range(self.num_frames(rate)):
+            yield self.frame(i, rate, render)
+
+    def frame_at_tick(self, tick: int, index: int | None = None, render: RenderConfig | None = None) -> Frame:
+        """Render the rig and assemble the ground truth at one simulation tick."""
+        renderer = self.renderer(render or RenderConfig())
+        rig = renderer.rig
+        pose = self.ego_to_global(tick)
+        images, depth = renderer.render(pose, self.boxes_at(tick))
+        status = self.ego_status(tick)
+        future, valid, boxes, box_valid, now, ids = self.ground_truth(tick)
+        return Frame(
+            scene_id=self.scene_id,
+            index=tick if index is None else index,
+            timestamp=tick / TICK_RATE_HZ,
+            tick=tick,
+            is_keyframe=tick % TICKS_PER_KEYFRAME == 0,
+            camera_names=rig.names,
+            images=images,
+            depth=depth,
+            intrinsics=rig.intrinsics.copy(),
+            cam_to_ego=rig.cam_to_ego.copy(),
+            post_rot=rig.post_rot.copy(),
+            post_tran=rig.post_tran.copy(),
+            ego_to_global=pose,
+            ego_status=status,
+            can_bus_row=can_bus_row(pose, status),
+            command=command_from_future(future),
+            gt_future=future,
+            gt_future_valid=valid,
+            agent_boxes=boxes,
+            agent_valid=box_valid,
+            agent_class=self.agent_class[ids],
+            agent_ids=ids.astype(np.int32),
+            agent_boxes_now=now,
+        )
+
+    def ground_truth(self, tick: int) -> tuple[np.ndarray, ...]:
+        """Future offsets (6, 2), their validity (6,), agent boxes (6, A, 5), validity (6, A),
+        current boxes (A, 5) and agent ids (A,) in the planning frame of the ego at ``tick``."""
+        pose = self.ego_to_global(tick)
+        to_ego = rigid_inverse(pose)
+        ego_yaw = np.arctan2(pose[1, 0], pose[0, 0])
+        steps = tick + TICKS_PER_KEYFRAME * np.arange(1, FUTURE_STEPS + 1)
+        valid = steps < self.num_ticks
+
+        positions = np.zeros((FUTURE_STEPS, 2))
+        for k in np.nonzero(valid)[0]:
+            rel = to_ego @ self.ego_to_global(int(steps[k]))
+            positions[k] = ego_xy_to_planning(rel[:2, 3])
+        prev = np.concatenate([np.zeros((1, 2)), positions[:-1]])
+        future = np.where(valid[:, None], positions - prev, 0.0)
+
+        def to_planning(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+            local = (xy - pose[:2, 3]) @ to_ego[:2, :2].T
+            return np.concatenate([ego_xy_to_planning(local), wrap_angle(heading - ego_yaw + np.pi / 2)[:, None]],
+                                  axis=1)
+
+        xy, heading = self.agent_poses(tick)
+        now_all = to_planning(xy, heading)
+        ids = np.nonzero(np.all(np.abs(now_all[:, :2]) < AGENT_RANGE_M, axis=1))[0]
+        dims = self.agent_size[ids, :2]
+        now = np.concatenate([now_all[ids, :2], dims, now_all[ids, 2:]], axis=1)
+        boxes = np.zeros((FUTURE_STEPS, len(ids), 5))
+        for k in np.nonzero(valid)[0]:
+            fxy, fheading = self.agent_poses(int(steps[k]))
+            p = to_planning(fxy[ids], fheading[ids])
+            boxes[k] = np.concatenate([p[:, :2], dims, p[:, 2:]], axis=1)
+        box_valid = np.repeat(valid[:, None], len(ids), axis=1)
+        return future, valid, boxes, box_valid, now, ids
+
+
+def _spawn_fleet(road_map: RoadMap, rng: np.random.Generator, config: WorldConfig,
+                 horizon_s: float) -> tuple[Fleet, np.ndarray, np.ndarray, np.ndarray]:
+    """Ego (vehicle 0) and moving vehicles on random lanes, apart from each other."""
+    n = 1 + config.num_vehicles
+    sizes = sample_vehicle_sizes(rng, n)
+    sizes[0] = EGO_SIZE_M
+    colours = sample_vehicle_colours(rng, n)
+    desired = np.concatenate([rng.uniform(*config.ego_speed_mps, 1), rng.uniform(*config.vehicle_speed_mps, n - 1)])
+    min_length = float(desired.max()) * horizon_s + 60.0
+    routes, s_init, positions = [], [], []
+    for k in range(n):
+        for _attempt in range(30):
+            edge = int(rng.integers(len(road_map.edges)))
+            direction = 1 if rng.random() < 0.5 else -1
+            lane = int(rng.integers(2))
+            route = build_route(road_map, rng, edge, direction, lane, min_length)
+            first_stop = float(route.event_s_stop[0]) if len(route.event_s_stop) else route.length
+            s = rng.uniform(0.0, max(first_stop - 25.0, 1.0))
+            xy, _ = route.pose_at(np.array(s))
+            if all(np.linalg.norm(xy - p) > SPAWN_CLEARANCE_M for p in positions):
+                break
+        routes.append(route)
+        s_init.append(s)
+        positions.append(xy)
+    v_init = desired * rng.uniform(0.3, 1.0, n)
+    fleet = Fleet(routes, sizes, desired, IdmParams())
+    return fleet, np.array(s_init), v_init, colours

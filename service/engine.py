@@ -1,0 +1,350 @@
+"""The inference engine: the three ONNX stages, per-frame caching units, batching.
+
+No web framework here. The engine takes :class:`PlanJob` s (one new frame plus the
+cached history frames chosen for it), gathers jobs of different sessions into one
+onnxruntime batch on a worker thread, and hands back :class:`PlanOutput` s (the
+trajectories plus the new frame's cacheable stage output).
+
+Stage I/O follows ``docs/architecture.md``:
+
+* ``warp``: image and bev stage for the new frame only (``cam_to_target = cam_to_ego``);
+  the head gets the T BEVs with ``frame_to_current = inv(E_t) @ E_f``. Cache: ``bev``.
+* ``project``: image stage for the new frame only; bev stage for all T frames in
+  one batched call with ``cam_to_target = inv(E_t) @ E_f @ cam_to_ego_f``. Cache:
+  ``frustum`` with the frame's calibration.
+
+A history slot with no suitable frame (``None``) is filled by the current frame,
+as the released code does at a scene start.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from export.runtime import ModelRuntime
+from resworld.geometry import can_bus_matrix, can_bus_row, cameras_to_current, relative_pose
+from service.errors import InternalError, Timeout, Unavailable
+
+log = logging.getLogger("resworld.service.engine")
+
+FEATURE_NAME = {"warp": "bev", "project": "frustum"}
+
+
+@dataclass(frozen=True, eq=False)
+class FrameInput:
+    """One validated, decoded frame in the manifest's camera order."""
+
+    timestamp: float
+    command: int  # 0 right, 1 left, 2 straight
+    images: np.ndarray  # (N, H, W, 3) uint8 RGB
+    intrinsics: np.ndarray  # (N, 3, 3) float64
+    cam_to_ego: np.ndarray  # (N, 4, 4) float64
+    post_rot: np.ndarray  # (N, 3, 3) float64
+    post_tran: np.ndarray  # (N, 3) float64
+    ego_to_global: np.ndarray  # (4, 4) float64
+    can_bus_row: np.ndarray  # (18,) float64, absolute part (resworld.geometry.can_bus_row)
+
+
+@dataclass(frozen=True, eq=False)
+class CachedFrame:
+    """What a session keeps of one past frame: its stage output and what re-aligning it needs."""
+
+    timestamp: float
+    ego_to_global: np.ndarray  # (4, 4) float64
+    can_bus_row: np.ndarray  # (18,) float64
+    features: np.ndarray  # warp: bev (E, Hb, Wb); project: frustum (N, C, D, Wf); float32, owned
+    intrinsics: np.ndarray | None = None  # project mode only: (N, 3, 3)
+    cam_to_ego: np.ndarray | None = None  # (N, 4, 4)
+    post_rot: np.ndarray | None = None  # (N, 3, 3)
+    post_tran: np.ndarray | None = None  # (N, 3)
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran)
+        return int(sum(a.nbytes for a in arrays if a is not None))
+
+    def arrays(self) -> tuple[np.ndarray | None, ...]:
+        return (self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran)
+
+
+@dataclass(eq=False)
+class PlanJob:
+    """One new frame and its T - 1 history slots (``None`` = the current frame stands in)."""
+
+    frame: FrameInput
+    history: Sequence[CachedFrame | None]
+    enqueued: float = 0.0  # time.perf_counter() at submit
+
+
+@dataclass(eq=False)
+class PlanOutput:
+    prior_trajectory: np.ndarray  # (modes, steps, 2) per-step offsets, planning frame, m
+    final_trajectory: np.ndarray  # (modes, steps, 2)
+    cached: CachedFrame  # the new frame, ready to append to its session
+    queue_ms: float
+    image_ms: float
+    bev_ms: float
+    head_ms: float
+    batch_size: int
+
+
+@dataclass(frozen=True)
+class BatchStats:
+    size: int
+    image_s: float
+    bev_s: float
+    head_s: float
+
+
+@dataclass
+class _Pending:
+    job: PlanJob
+    future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
+
+
+_STOP = object()
+
+
+class Engine:
+    """The stages of one exported model plus a batching worker thread.
+
+    Args:
+        runtime: the loaded model (``export.runtime.load_model``).
+        max_batch_size: most frames in one onnxruntime call.
+        max_queue_delay_s: how long the first frame of a batch waits for more.
+        max_queue_size: frames that may wait; :meth:`submit` refuses more (503).
+        retry_after_s: the Retry-After a refused frame is told.
+        on_batch: called on the worker thread after every batch (metrics).
+    """
+
+    def __init__(
+        self,
+        runtime: ModelRuntime,
+        max_batch_size: int = 8,
+        max_queue_delay_s: float = 0.002,
+        max_queue_size: int = 64,
+        retry_after_s: int = 1,
+        on_batch: Callable[[BatchStats], None] | None = None,
+    ):
+        assert max_batch_size >= 1, "max_batch_size must be >= 1"
+        self.runtime = runtime
+        self.manifest = runtime.manifest
+        self.temporal_mode = self.manifest.temporal_mode
+        assert self.temporal_mode in FEATURE_NAME, f"unknown temporal mode {self.temporal_mode!r}"
+        self.num_frames = int(self.manifest.num_frames)
+        self.max_batch_size = max_batch_size
+        self.max_queue_delay_s = max_queue_delay_s
+        self.retry_after_s = retry_after_s
+        self.on_batch = on_batch
+        self._dtypes = {
+            name: {t.name: np.dtype(t.dtype) for t in graph.inputs} for name, graph in self.manifest.graphs.items()
+        }
+        self._head_warps = "frame_to_current" in runtime.input_names("head")
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._loop, name="resworld-engine", daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self._thread is not None:
+            self._queue.put(_STOP)  # blocks only while the queue is full, which a stopping server drains
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    @property
+    def queue_depth(self) -> int:
+        return self._queue.qsize()
+
+    # ------------------------------------------------------------------ submission
+
+    async def submit(self, job: PlanJob, timeout_s: float) -> PlanOutput:
+        """Queue one job and wait for its batch; 503 when the queue is full."""
+        assert self._thread is not None, "engine not started"
+        pending = _Pending(job)
+        job.enqueued = time.perf_counter()
+        try:
+            self._queue.put_nowait(pending)
+        except queue.Full:
+            raise Unavailable(
+                f"the engine queue is full ({self._queue.maxsize} frames waiting); retry later",
+                code="queue_full",
+                retry_after_s=self.retry_after_s,
+            ) from None
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(pending.future), timeout_s)
+        except asyncio.TimeoutError:
+            pending.future.cancel()
+            raise Timeout(f"no result within {timeout_s:g} s") from None
+
+    def _loop(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is _STOP:
+                return
+            batch = [first]
+            deadline = first.job.enqueued + self.max_queue_delay_s
+            stop = False
+            while len(batch) < self.max_batch_size:
+                remaining = deadline - time.perf_counter()
+                try:
+                    item = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is _STOP:
+                    stop = True
+                    break
+                batch.append(item)
+            live = [p for p in batch if p.future.set_running_or_notify_cancel()]
+            if live:
+                try:
+                    outputs = self.run_batch([p.job for p in live])
+                except Exception:  # onnxruntime errors are untyped; every waiter gets a 500
+                    log.exception("batch of %d failed", len(live))
+                    for p in live:
+                        p.future.set_exception(InternalError("inference failed; see the server log"))
+                else:
+                    for p, out in zip(live, outputs):
+                        p.future.set_result(out)
+            if stop:
+                return
+
+    # ------------------------------------------------------------------ the stages
+
+    def _run(self, graph: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+        dtypes = self._dtypes[graph]
+        cast = {k: np.ascontiguousarray(v, dtype=dtypes.get(k, v.dtype)) for k, v in feeds.items() if k in dtypes}
+        return self.runtime.run(graph, **cast)
+
+    def run_batch(self, jobs: Sequence[PlanJob]) -> list[PlanOutput]:
+        """Run one batch synchronously (the worker thread, warm-up and tests call this)."""
+        assert jobs, "empty batch"
+        for job in jobs:
+            assert len(job.history) == self.num_frames - 1, "history must have T - 1 slots"
+        start = time.perf_counter()
+        frames = [j.frame for j in jobs]
+        intrinsics = np.stack([f.intrinsics for f in frames])
+        cam_to_ego = np.stack([f.cam_to_ego for f in frames])
+        post_rot = np.stack([f.post_rot for f in frames])
+        post_tran = np.stack([f.post_tran for f in frames])
+        frustum = self._run(
+            "image_stage",
+            images=np.stack([f.images for f in frames]),
+            intrinsics=intrinsics,
+            cam_to_ego=cam_to_ego,
+            post_rot=post_rot,
+            post_tran=post_tran,
+        )["frustum"]  # (B, N, C, D, Wf)
+        t_image = time.perf_counter()
+
+        poses = [[j.frame.ego_to_global] + [h.ego_to_global if h else j.frame.ego_to_global for h in j.history] for j in jobs]
+        if self.temporal_mode == "warp":
+            new = self._run(
+                "bev_stage", frustum=frustum, intrinsics=intrinsics, cam_to_target=cam_to_ego, post_rot=post_rot, post_tran=post_tran
+            )["bev"]  # (B, E, Hb, Wb)
+            bev = np.stack(
+                [np.stack([new[b]] + [h.features if h else new[b] for h in job.history]) for b, job in enumerate(jobs)]
+            )  # (B, T, E, Hb, Wb)
+            cached_features = new
+        else:
+            # slot 0 and every stand-in use the new frame; the rest their cached frustum + calibration
+            fr, intr, c2t, prot, ptran = [], [], [], [], []
+            for b, job in enumerate(jobs):
+                e_t = job.frame.ego_to_global
+                for h in [None, *job.history]:
+                    fr.append(frustum[b] if h is None else h.features)
+                    intr.append(intrinsics[b] if h is None else h.intrinsics)
+                    prot.append(post_rot[b] if h is None else h.post_rot)
+                    ptran.append(post_tran[b] if h is None else h.post_tran)
+                    e_f, cams = (e_t, cam_to_ego[b]) if h is None else (h.ego_to_global, h.cam_to_ego)
+                    c2t.append(cameras_to_current(e_t, e_f, cams))  # (N, 4, 4) float64
+            out = self._run(
+                "bev_stage",
+                frustum=np.stack(fr),
+                intrinsics=np.stack(intr),
+                cam_to_target=np.stack(c2t),
+                post_rot=np.stack(prot),
+                post_tran=np.stack(ptran),
+            )["bev"]  # (B * T, E, Hb, Wb)
+            bev = out.reshape(len(jobs), self.num_frames, *out.shape[1:])
+            cached_features = frustum
+        t_bev = time.perf_counter()
+
+        can_bus = np.stack(
+            [can_bus_matrix(np.stack([j.frame.can_bus_row] + [h.can_bus_row if h else j.frame.can_bus_row for h in j.history])) for j in jobs]
+        )  # (B, T, 18)
+        feeds = {"bev": bev, "can_bus": can_bus, "command": np.array([f.command for f in frames], dtype=np.int64)}
+        if self._head_warps:
+            feeds["frame_to_current"] = np.stack([relative_pose(p[0], np.stack(p)) for p in poses])  # (B, T, 4, 4)
+        head = self._run("head", **feeds)
+        t_head = time.perf_counter()
+
+        stats = BatchStats(len(jobs), t_image - start, t_bev - t_image, t_head - t_bev)
+        if self.on_batch is not None:
+            self.on_batch(stats)
+        outputs = []
+        for b, job in enumerate(jobs):
+            f = job.frame
+            project = self.temporal_mode == "project"
+            cached = CachedFrame(
+                timestamp=f.timestamp,
+                ego_to_global=f.ego_to_global,
+                can_bus_row=f.can_bus_row,
+                features=cached_features[b].copy(),  # own the memory: a view would pin the whole batch
+                intrinsics=f.intrinsics if project else None,
+                cam_to_ego=f.cam_to_ego if project else None,
+                post_rot=f.post_rot if project else None,
+                post_tran=f.post_tran if project else None,
+            )
+            outputs.append(
+                PlanOutput(
+                    prior_trajectory=np.asarray(head["prior_trajectory"][b], dtype=np.float64),
+                    final_trajectory=np.asarray(head["final_trajectory"][b], dtype=np.float64),
+                    cached=cached,
+                    queue_ms=max(0.0, (start - job.enqueued) * 1e3) if job.enqueued else 0.0,
+                    image_ms=stats.image_s * 1e3,
+                    bev_ms=stats.bev_s * 1e3,
+                    head_ms=stats.head_s * 1e3,
+                    batch_size=len(jobs),
+                )
+            )
+        return outputs
+
+    # ------------------------------------------------------------------ warm-up
+
+    def dummy_frame(self, timestamp: float = 0.0) -> FrameInput:
+        """A plausible all-black frame (identity rig, pinhole intrinsics) for warm-up."""
+        m = self.manifest
+        n, h, w = len(m.cameras), m.image_height, m.image_width
+        k = np.array([[w, 0.0, w / 2], [0.0, w, h / 2], [0.0, 0.0, 1.0]])
+        pose = np.eye(4)
+        return FrameInput(
+            timestamp=timestamp,
+            command=2,
+            images=np.zeros((n, h, w, 3), np.uint8),
+            intrinsics=np.repeat(k[None], n, 0),
+            cam_to_ego=np.repeat(np.eye(4)[None], n, 0),
+            post_rot=np.repeat(np.eye(3)[None], n, 0),
+            post_tran=np.zeros((n, 3)),
+            ego_to_global=pose,
+            can_bus_row=can_bus_row(pose),
+        )
+
+    def warm_up(self, batch_sizes: Sequence[int] = (1,)) -> None:
+        """Run dummy batches so that the first real request does not pay for allocation."""
+        frame = self.dummy_frame()
+        for size in sorted(set(batch_sizes)):
+            self.run_batch([PlanJob(frame, [None] * (self.num_frames - 1)) for _ in range(size)])

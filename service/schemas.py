@@ -1,0 +1,259 @@
+"""Request and reply models of the ResWorld service (``docs/api.md``).
+
+The clients import these instead of redefining the payloads. One model serves
+both wire encodings:
+
+* JSON: ``bytes`` fields (``image``, ``pixels.data``) are base64 strings
+  (standard or URL-safe alphabet); parse with ``PlanRequest.model_validate_json``.
+* msgpack (``Content-Type: application/msgpack``): the same map structure with
+  ``bytes`` fields as msgpack bin; parse with ``PlanRequest.model_validate(msgpack.unpackb(body))``
+  and build with ``msgpack.packb(request.model_dump())``.
+
+Units and frames: timestamps in seconds; poses are 4x4 row-major ego-to-global
+(ego: x forward, y left, z up, metres); ``cam_to_ego`` maps OpenCV camera axes
+(x right, y down, z forward) into the ego frame; waypoints are cumulative
+positions in the planning frame (x right, y forward, metres, ego origin) at
+``step_s``, ``2 step_s``, ... (0.5 s .. 3.0 s for the shipped models).
+
+Schema validation here checks structure, types and finiteness; the checks that
+need the model's manifest (camera names, image size) or geometry (rigid poses,
+intrinsics layout) live in ``service.validation``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+SESSION_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,128}$"
+COMMANDS = ("right", "left", "straight")  # index order of the model's modes
+ResetReason = Literal["session_start", "gap", "pose_jump", "client_reset"]
+CommandName = Literal["right", "left", "straight"]
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Matrix3 = Annotated[list[Vector3], Field(min_length=3, max_length=3)]
+Row4 = Annotated[list[Finite], Field(min_length=4, max_length=4)]
+Matrix4 = Annotated[list[Row4], Field(min_length=4, max_length=4)]
+EgoStatus = Annotated[list[Finite], Field(min_length=9, max_length=9)]
+SessionId = Annotated[str, Field(pattern=SESSION_ID_PATTERN, description="session id, `^[A-Za-z0-9_.:-]{1,128}$`")]
+Waypoints = Annotated[list[list[float]], Field(description="(6, 2) cumulative waypoints, planning frame, metres")]
+
+
+def command_index(command: str | int) -> int:
+    """``"right" | "left" | "straight"`` or ``0 | 1 | 2`` to the model's mode index."""
+    return COMMANDS.index(command) if isinstance(command, str) else int(command)
+
+
+class _Wire(BaseModel):
+    """Shared config: unknown fields are errors; bytes travel as base64 in JSON."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        val_json_bytes="base64",
+        ser_json_bytes="base64",
+        protected_namespaces=(),
+    )
+
+
+# --------------------------------------------------------------------------- requests
+
+
+class RawPixels(_Wire):
+    """Decoded pixels instead of an encoded image: ``shape`` (H, W, 3), uint8 RGB, row-major."""
+
+    shape: Annotated[list[int], Field(min_length=3, max_length=3, description="[height, width, 3]")]
+    dtype: Literal["uint8"] = "uint8"
+    data: bytes = Field(description="height * width * 3 bytes, RGB, row-major")
+
+
+class CameraInput(_Wire):
+    """One camera of one frame: the image and the calibration that goes with it.
+
+    Exactly one of ``image`` (JPEG or PNG file bytes) and ``pixels`` (raw uint8 RGB).
+    The image must already have the model's input size (manifest ``image_height`` x
+    ``image_width``); ``post_rot``/``post_tran`` describe any resize/crop that got it
+    there (original pixel (u, v), depth d -> post_rot @ (u, v, d) + post_tran).
+    """
+
+    image: bytes | None = Field(None, description="JPEG or PNG bytes (base64 in JSON)")
+    pixels: RawPixels | None = Field(None, description="raw uint8 RGB pixels instead of an encoded image")
+    intrinsics: Matrix3 = Field(description="3x3 [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels of the original image")
+    cam_to_ego: Matrix4 = Field(description="4x4 rigid camera-to-ego transform (OpenCV camera axes)")
+    post_rot: Matrix3 | None = Field(None, description="3x3 image-augmentation rotation/scale; default identity")
+    post_tran: Vector3 | None = Field(None, description="3-vector image-augmentation translation; default zero")
+
+    @model_validator(mode="after")
+    def _one_image(self) -> "CameraInput":
+        if (self.image is None) == (self.pixels is None):
+            raise ValueError("give exactly one of 'image' (JPEG/PNG bytes) and 'pixels' (raw uint8 RGB)")
+        return self
+
+
+class FrameBase(_Wire):
+    """The fields every frame carries, whatever the endpoint."""
+
+    timestamp: Finite = Field(description="capture time in seconds; strictly increasing within a session")
+    command: Literal["right", "left", "straight", 0, 1, 2] = Field(
+        description='driving command: "right"|"left"|"straight" or 0|1|2'
+    )
+    ego_to_global: Matrix4 = Field(description="4x4 rigid ego pose (ego-to-global) at this frame")
+    cameras: dict[str, CameraInput] = Field(description="one entry per camera of the model's rig, by name")
+    ego_status: EgoStatus | None = Field(
+        None,
+        description="optional 9 values in ego axes: acceleration xyz (m/s^2), rotation rate xyz (rad/s), velocity xyz (m/s)",
+    )
+    reset: bool = Field(False, description="drop the session's history before this frame (any timestamp is accepted)")
+
+    @field_validator("command", mode="before")
+    @classmethod
+    def _no_bool(cls, value: Any) -> Any:
+        if isinstance(value, bool):  # bool is an int subclass; True is not a command
+            raise ValueError('command must be "right", "left", "straight", 0, 1 or 2')
+        return value
+
+    @property
+    def command_index(self) -> int:
+        return command_index(self.command)
+
+
+class PlanFrame(FrameBase):
+    """One frame of a ``POST /v1/plan`` batch."""
+
+    session_id: SessionId
+
+
+class PlanRequest(_Wire):
+    """``POST /v1/plan``: frames of one or many sessions (same-session frames run in timestamp order)."""
+
+    frames: list[PlanFrame] = Field(min_length=1, description="frames to plan; replies come back in this order")
+    all_modes: bool = Field(False, description="also return the trajectories of all three command modes")
+
+
+class StreamFrame(FrameBase):
+    """One websocket message on ``/v1/sessions/{id}/stream``; the session comes from the path."""
+
+    session_id: SessionId | None = Field(None, description="optional; must equal the path's session id")
+    all_modes: bool = Field(False, description="also return the trajectories of all three command modes")
+
+
+# --------------------------------------------------------------------------- replies
+
+
+class ModeWaypoints(_Wire):
+    prior_waypoints: Waypoints
+    final_waypoints: Waypoints
+
+
+class HistorySlot(_Wire):
+    """One of the T frames the model saw, order [t, t-1, ..., t-k]."""
+
+    slot: int = Field(description="0 = the current frame, j = the frame wanted at t - j * history_spacing_s")
+    target_timestamp: float = Field(description="the time this slot wanted (s)")
+    timestamp: float = Field(description="the time of the frame used (s); the current frame's when it stood in")
+    stand_in: bool = Field(description="no cached frame was within tolerance, so the current frame stood in")
+
+
+class HistoryInfo(_Wire):
+    frames: list[HistorySlot]
+    reset: bool = Field(description="the session's history was dropped before this frame")
+    reset_reason: ResetReason | None = Field(None, description="why: session_start, gap, pose_jump, client_reset")
+    history_length: int = Field(description="frames cached in the session after this frame")
+
+
+class Timing(_Wire):
+    """Where the time of one frame went, milliseconds. Stage times are those of the whole batch."""
+
+    decode_ms: float = Field(description="validating and decoding this frame's images")
+    queue_ms: float = Field(description="waiting for the engine (session lock excluded)")
+    image_ms: float = Field(description="image stage of the batch")
+    bev_ms: float = Field(description="bev stage of the batch")
+    head_ms: float = Field(description="head of the batch")
+    total_ms: float = Field(description="from request arrival to this frame's result")
+    batch_size: int = Field(description="frames in the onnxruntime batch this frame ran in")
+
+
+class ModelRef(_Wire):
+    name: str
+    version: str
+    hash: str = Field(description="Manifest.model_hash: short hash over the three graphs")
+
+
+class FrameResult(_Wire):
+    """The plan for one frame."""
+
+    session_id: str
+    timestamp: float
+    command: CommandName = Field(description="the commanded mode the waypoints below belong to")
+    prior_waypoints: Waypoints = Field(description="commanded mode's prior trajectory (cumulative), planning frame, m")
+    final_waypoints: Waypoints = Field(description="commanded mode's final (FGTR-refined) trajectory, planning frame, m")
+    modes: dict[CommandName, ModeWaypoints] | None = Field(None, description="all three modes, with all_modes=true")
+    history: HistoryInfo
+    timing: Timing
+    model: ModelRef
+
+
+class PlanResponse(_Wire):
+    results: list[FrameResult] = Field(description="one result per request frame, in request order")
+
+
+class SessionInfo(_Wire):
+    session_id: str
+    history_length: int = Field(description="cached frames")
+    last_timestamp: float | None = Field(description="timestamp of the newest frame (s)")
+    cached_bytes: int = Field(description="memory held by the cached stage outputs")
+    frames_seen: int = Field(description="frames accepted since the session started")
+    resets: int = Field(description="history resets since the session started (the first frame counts)")
+    idle_s: float = Field(description="seconds since the session was last used")
+    expires_in_s: float = Field(description="seconds until idle eviction")
+    digest: str | None = Field(None, description="sha256 over the session state, with ?digest=true")
+
+
+class DeletedSession(_Wire):
+    session_id: str
+    deleted: bool
+    freed_bytes: int
+
+
+class ModelInfo(_Wire):
+    name: str
+    version: str
+    hash: str
+    trained: bool = Field(description="false for a random-init export")
+    weights_source: str
+    weights_sha256: str
+    temporal_mode: Literal["project", "warp"]
+    num_frames: int = Field(description="T = k + 1 frames per plan")
+    history_spacing_s: float
+    history_tolerance_s: float = Field(description="the tolerance in use (manifest or settings override)")
+    step_s: float
+    waypoint_times_s: list[float]
+    cameras: list[str] = Field(description="camera names in the model's order; every frame needs all of them")
+    image_height: int
+    image_width: int
+    opset: int
+    deform_op: str
+    conventions: dict[str, str]
+    parity: dict[str, Any]
+    versions: dict[str, str]
+
+
+class HealthStatus(_Wire):
+    status: Literal["ok"] = "ok"
+
+
+class ReadyStatus(_Wire):
+    ready: bool
+    status: Literal["loading", "warming_up", "ready", "failed"]
+    detail: str | None = None
+
+
+class ErrorDetail(_Wire):
+    code: str = Field(description="stable machine-readable code (docs/api.md)")
+    message: str
+    field: str | None = Field(None, description="the offending field, e.g. frames[0].cameras.CAM_FRONT.image")
+
+
+class ErrorResponse(_Wire):
+    error: ErrorDetail

@@ -1,0 +1,392 @@
+"""Fixtures of the service tests: tiny exported models, synthetic drives, request builders.
+
+The session-scoped exports are real (``export.exporter.export_model`` of a seeded
+random-init tiny model, warp and project). The PyTorch model each export came
+from stays in memory as the offline reference. Images are PNG (lossless), so the
+service and the offline model see the same pixels.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+
+with warnings.catch_warnings():  # starlette's TestClient nags about its httpx transport once, at import
+    warnings.simplefilter("ignore")
+    import fastapi.testclient  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[2]
+SPACING_S = 0.5
+TOLERANCE_S = 0.15
+
+
+# --------------------------------------------------------------------------- exported models
+
+
+@dataclass
+class Exported:
+    mode: str
+    model_dir: Path
+    cfg: Any
+    model: Any  # model.network.ResWorld, eval mode
+    manifest: Any
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.manifest.cameras)
+
+
+def _export(tmp_path_factory: pytest.TempPathFactory, mode: str) -> Exported:
+    torch = pytest.importorskip("torch")
+    from export.exporter import export_model
+    from model.config import get_config
+    from model.network import ResWorld
+
+    cfg = get_config("tiny").replace(flags__temporal_mode=mode)
+    torch.manual_seed(0)
+    model = ResWorld(cfg).eval()
+    out = tmp_path_factory.mktemp(f"tiny-{mode}")
+    # validate=False: parity with PyTorch is the exporter's test; ours is tests/service/test_parity.py
+    manifest = export_model(cfg, out, model=model, seed=0, validate=False, log=None)
+    return Exported(mode, out, cfg, model, manifest)
+
+
+@pytest.fixture(scope="session")
+def warp_model(tmp_path_factory) -> Exported:
+    return _export(tmp_path_factory, "warp")
+
+
+@pytest.fixture(scope="session")
+def project_model(tmp_path_factory) -> Exported:
+    return _export(tmp_path_factory, "project")
+
+
+@pytest.fixture(scope="session", params=["warp", "project"])
+def any_model(request) -> Exported:
+    return request.getfixturevalue(f"{request.param}_model")
+
+
+# --------------------------------------------------------------------------- synthetic drives
+
+
+@dataclass
+class DriveFrame:
+    timestamp: float
+    command: int
+    pose: np.ndarray  # (4, 4) float64 ego-to-global
+    images: np.ndarray  # (N, H, W, 3) uint8
+    intrinsics: np.ndarray  # (N, 3, 3) float32-exact float64
+    cam_to_ego: np.ndarray  # (N, 4, 4)
+    post_rot: np.ndarray  # (N, 3, 3)
+    post_tran: np.ndarray  # (N, 3)
+    ego_status: np.ndarray  # (9,)
+    pngs: list[bytes] = field(default_factory=list)
+
+
+def f32_exact(a: np.ndarray) -> np.ndarray:
+    """Values that survive float32 unchanged, so offline (float32 tensors) and service (JSON floats) agree bitwise."""
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def drive(cfg: Any, timestamps: list[float], seed: int = 0, speed_mps: float = 8.0, yaw_rate: float = 0.1) -> list[DriveFrame]:
+    """A car on a gentle curve, a fixed camera rig, fresh random images per frame."""
+    from export.specs import camera_rig
+    from tests.conftest import pose
+
+    rng = np.random.default_rng(seed)
+    rig = {k: f32_exact(v) for k, v in camera_rig(cfg, rng).items()}
+    n, h, w = cfg.image.num_cams, cfg.image.height, cfg.image.width
+    x0, y0, yaw0 = rng.uniform(-200, 200, 2).tolist() + [rng.uniform(0, 2 * np.pi)]
+    frames = []
+    for t in timestamps:
+        yaw = yaw0 + yaw_rate * t
+        p = pose(x0 + speed_mps * t * np.cos(yaw0), y0 + speed_mps * t * np.sin(yaw0), yaw)
+        images = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+        frames.append(
+            DriveFrame(
+                timestamp=float(t),
+                command=int(rng.integers(0, 3)),
+                pose=p,
+                images=images,
+                intrinsics=rig["intrinsics"],
+                cam_to_ego=rig["cam_to_ego"],
+                post_rot=rig["post_rot"],
+                post_tran=rig["post_tran"],
+                ego_status=f32_exact(rng.normal(0, 1, 9)),
+                pngs=[png_bytes(im) for im in images],
+            )
+        )
+    return frames
+
+
+def frame_json(f: DriveFrame, cameras: list[str], session_id: str | None = None, **extra: Any) -> dict[str, Any]:
+    """A frame as a JSON-ready dict (base64 PNGs)."""
+    out: dict[str, Any] = {
+        "timestamp": f.timestamp,
+        "command": f.command,
+        "ego_to_global": f.pose.tolist(),
+        "ego_status": f.ego_status.tolist(),
+        "cameras": {
+            name: {
+                "image": base64.b64encode(f.pngs[i]).decode(),
+                "intrinsics": f.intrinsics[i].tolist(),
+                "cam_to_ego": f.cam_to_ego[i].tolist(),
+                "post_rot": f.post_rot[i].tolist(),
+                "post_tran": f.post_tran[i].tolist(),
+            }
+            for i, name in enumerate(cameras)
+        },
+    }
+    if session_id is not None:
+        out["session_id"] = session_id
+    out.update(extra)
+    return out
+
+
+def frame_msgpack(f: DriveFrame, cameras: list[str], session_id: str | None = None, raw: bool = False, **extra: Any) -> dict[str, Any]:
+    """The same frame for a msgpack body: bytes stay bytes (PNG, or raw pixels with ``raw``)."""
+    out = frame_json(f, cameras, session_id, **extra)
+    for i, name in enumerate(cameras):
+        cam = out["cameras"][name]
+        if raw:
+            del cam["image"]
+            cam["pixels"] = {"shape": list(f.images[i].shape), "data": f.images[i].tobytes()}
+        else:
+            cam["image"] = f.pngs[i]
+    return out
+
+
+# --------------------------------------------------------------------------- the offline reference
+
+
+def choose_slots(frames: list[DriveFrame], i: int, num_frames: int, spacing: float = SPACING_S, tol: float = TOLERANCE_S) -> list[int]:
+    """Brute force: for slot j the earlier frame nearest t - j * spacing within tol, else i itself."""
+    t = frames[i].timestamp
+    slots = [i]
+    for j in range(1, num_frames):
+        target = t - j * spacing
+        best = min(range(i), key=lambda k: (abs(frames[k].timestamp - target), -k), default=None)
+        slots.append(best if best is not None and abs(frames[best].timestamp - target) <= tol + 1e-9 else i)
+    return slots
+
+
+def offline_waypoints(exported: Exported, frames: list[DriveFrame], which: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """``ResWorld.forward`` on the k + 1 frames each of ``which`` gets -> cumulative (prior, final), (3, 6, 2)."""
+    import torch
+
+    from resworld.geometry import can_bus_matrix, can_bus_row
+
+    T = exported.cfg.num_frames
+    picks = [choose_slots(frames, i, T) for i in which]
+
+    def stack(attr: str, dtype) -> torch.Tensor:
+        return torch.from_numpy(np.stack([np.stack([getattr(frames[k], attr) for k in p]) for p in picks]).astype(dtype))
+
+    can = np.stack([can_bus_matrix(np.stack([can_bus_row(frames[k].pose, frames[k].ego_status) for k in p])) for p in picks])
+    with torch.no_grad():
+        out = exported.model(
+            images=stack("images", np.uint8),
+            intrinsics=stack("intrinsics", np.float32),
+            cam_to_ego=stack("cam_to_ego", np.float32),
+            post_rot=stack("post_rot", np.float32),
+            post_tran=stack("post_tran", np.float32),
+            ego_to_global=stack("pose", np.float64),
+            can_bus=torch.from_numpy(can.astype(np.float32)),
+            command=torch.tensor([frames[i].command for i in which], dtype=torch.int64),
+        )
+    prior = np.cumsum(out.prior_trajectory.numpy().astype(np.float64), axis=-2)
+    final = np.cumsum(out.final_trajectory.numpy().astype(np.float64), axis=-2)
+    return {i: (prior[b], final[b]) for b, i in enumerate(which)}
+
+
+# --------------------------------------------------------------------------- apps and servers
+
+
+def make_settings(model_dir: Path, **overrides: Any):
+    from service.settings import Settings
+
+    base = dict(model_dir=model_dir, intra_op_threads=2, max_queue_delay_ms=1.0, sweep_interval_s=0.05, decode_threads=2)
+    base.update(overrides)
+    return Settings(**base)
+
+
+def wait_ready(client, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if client.get("/readyz").status_code == 200:
+            return
+        time.sleep(0.02)
+    raise TimeoutError("service did not turn ready")
+
+
+@pytest.fixture
+def client_factory():
+    """``make(model_dir, **settings)`` -> a started TestClient (ready); all closed at teardown."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    opened = []
+
+    def make(model_dir: Path, ready: bool = True, **overrides: Any):
+        client = TestClient(create_app(make_settings(model_dir, **overrides)))
+        client.__enter__()
+        opened.append(client)
+        if ready:
+            wait_ready(client)
+        return client
+
+    yield make
+    for client in reversed(opened):
+        client.__exit__(None, None, None)
+
+
+def metric(client, name: str, **labels: str) -> float | None:
+    """One sample of ``GET /metrics`` (None when absent)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for family in text_string_to_metric_families(client.get("/metrics").text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in labels.items()):
+                return sample.value
+    return None
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Server:
+    url: str
+    ws_url: str
+    process: subprocess.Popen
+
+
+def start_server(model_dir: Path, env_overrides: dict[str, str] | None = None) -> Server:
+    """``resworld serve`` in a subprocess on a free loopback port; waits for /readyz."""
+    import os
+
+    import httpx
+
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="2", RESWORLD_LOG_LEVEL="warning")
+    env.update(env_overrides or {})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "resworld.cli", "serve", "--model-dir", str(model_dir), "--host", "127.0.0.1", "--port", str(port)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}: {proc.stdout.read().decode()[-3000:]}")
+        try:
+            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
+                return Server(url, f"ws://127.0.0.1:{port}", proc)
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    proc.kill()
+    raise TimeoutError("server did not turn ready")
+
+
+def stop_server(server: Server) -> None:
+    server.process.terminate()
+    try:
+        server.process.wait(15)
+    except subprocess.TimeoutExpired:
+        server.process.kill()
+        server.process.wait(5)
+
+
+# --------------------------------------------------------------------------- streams with their offline answers
+
+
+def twelve_hz(n: int, seed: int = 1) -> list[float]:
+    """A 12 Hz clock with +-10 ms jitter: history must be picked by time, not by count."""
+    jitter = np.random.default_rng(seed).uniform(-0.01, 0.01, n)
+    return [round(i / 12 + float(j), 6) for i, j in zip(range(n), jitter)]
+
+
+# stream name -> (timestamps, the frames compared against the offline model)
+STREAMS = {
+    "2hz": ([0.0, 0.5, 1.0, 1.5], [0, 1, 2, 3]),
+    "12hz": (twelve_hz(14), [0, 5, 6, 9, 12, 13]),
+}
+
+
+@dataclass
+class Reference:
+    frames: list[DriveFrame]
+    compare: list[int]
+    offline: dict[int, tuple[np.ndarray, np.ndarray]]  # frame index -> cumulative (prior, final), (3, 6, 2)
+    slots: dict[int, list[int]]  # frame index -> frame indices the offline model used, [t, t-1, ...]
+
+
+_REFERENCES: dict[str, dict[str, Reference]] = {}
+
+
+def references_for(exported: Exported) -> dict[str, Reference]:
+    """The streams of ``STREAMS`` with the offline answers of ``exported`` (computed once per mode)."""
+    if exported.mode not in _REFERENCES:
+        out = {}
+        for seed, (name, (times, compare)) in enumerate(STREAMS.items()):
+            frames = drive(exported.cfg, times, seed=seed)
+            offline = offline_waypoints(exported, frames, compare)
+            slots = {i: choose_slots(frames, i, exported.cfg.num_frames) for i in compare}
+            out[name] = Reference(frames, compare, offline, slots)
+        _REFERENCES[exported.mode] = out
+    return _REFERENCES[exported.mode]
+
+
+@pytest.fixture(scope="session")
+def references(any_model) -> dict[str, Reference]:
+    return references_for(any_model)
+
+
+@pytest.fixture(scope="session")
+def warp_references(warp_model) -> dict[str, Reference]:
+    return references_for(warp_model)
+
+
+def assert_matches_offline(result: dict[str, Any], ref: Reference, i: int, atol: float = 1e-4) -> None:
+    """One service result against the offline model: waypoints, every mode, and the history used."""
+    from service.schemas import COMMANDS
+
+    prior, final = ref.offline[i]
+    f = ref.frames[i]
+    cmd = f.command
+    assert result["command"] == COMMANDS[cmd]
+    np.testing.assert_allclose(result["prior_waypoints"], prior[cmd], atol=atol, rtol=0)
+    np.testing.assert_allclose(result["final_waypoints"], final[cmd], atol=atol, rtol=0)
+    if result.get("modes"):
+        for m, name in enumerate(COMMANDS):
+            np.testing.assert_allclose(result["modes"][name]["final_waypoints"], final[m], atol=atol, rtol=0)
+            np.testing.assert_allclose(result["modes"][name]["prior_waypoints"], prior[m], atol=atol, rtol=0)
+    used = [slot["timestamp"] for slot in result["history"]["frames"]]
+    assert used == [ref.frames[k].timestamp for k in ref.slots[i]]
+    assert [slot["stand_in"] for slot in result["history"]["frames"][1:]] == [k == i for k in ref.slots[i][1:]]

@@ -1,0 +1,420 @@
+"""The HTTP API on a real tiny export (TestClient): contract, bad input, sessions, batching, overload."""
+
+from __future__ import annotations
+
+import base64
+import copy
+import json
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.engine import Engine
+from tests.conftest import pose
+from tests.service.conftest import drive, frame_json, make_settings, metric, png_bytes, twelve_hz, wait_ready
+
+# --------------------------------------------------------------------------- bad input leaves no trace
+
+LIMITS = dict(max_body_bytes=4_000_000, max_pixels=50_000, max_frames_per_request=4, max_batch_size=2)
+
+
+@pytest.fixture(scope="module")
+def strict(warp_model):
+    """A client with small limits and a session 's' holding two frames (t = 1.0, 1.5)."""
+    client = TestClient(create_app(make_settings(warp_model.model_dir, **LIMITS)))
+    with client:
+        wait_ready(client)
+        frames = drive(warp_model.cfg, [1.0, 1.5, 2.0, 2.5], seed=7)
+        for f in frames[:2]:
+            r = client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="s")]})
+            assert r.status_code == 200, r.text
+        yield client, frames
+
+
+def good(strict_fixture, warp_model, i: int = 2, session_id: str = "s") -> dict:
+    _, frames = strict_fixture
+    return frame_json(frames[i], warp_model.cameras, session_id=session_id)
+
+
+def set_path(body: dict, path: list, value=None, delete: bool = False) -> dict:
+    node = body
+    for key in path[:-1]:
+        node = node[key]
+    if delete:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return body
+
+
+def b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def scaled_pose(scale: float) -> list:
+    p = np.eye(4)
+    p[0, 0] = scale
+    return p.tolist()
+
+
+CAM = ["cameras", "CAM_FRONT"]
+
+
+def case_bodies(frame: dict, other: dict, cameras: list[str]) -> dict[str, tuple]:
+    """name -> (body or (raw bytes, content type), status, code, field)."""
+    f = lambda: copy.deepcopy(frame)  # noqa: E731
+    wrap = lambda *frames: {"frames": list(frames)}  # noqa: E731
+    odd_png = b64(png_bytes(np.zeros((95, 256, 3), np.uint8)))
+    big_png = b64(png_bytes(np.zeros((200, 300, 3), np.uint8)))
+    inf_pose = json.dumps(wrap(set_path(f(), ["ego_to_global", 0, 3], "INF"))).replace('"INF"', "1e999")
+    nan_mp = f()
+    nan_mp["ego_to_global"][0][3] = float("nan")
+    raw_short = frame_msgpack_from(frame)
+    later = f()
+    later["timestamp"] = frame["timestamp"] + 0.5
+    return {
+        "bad_json": ((b'{"frames": [', "application/json"), 400, "bad_json", None),
+        "bad_msgpack": ((b"\xc1\xc1", "application/msgpack"), 400, "bad_msgpack", None),
+        "not_an_object": ((b"[1, 2]", "application/json"), 422, "invalid_field", None),
+        "media_type": ((b"a,b", "text/csv"), 415, "unsupported_media_type", "content-type"),
+        "missing_camera": (wrap(set_path(f(), ["cameras", cameras[-1]], delete=True)), 422, "missing_camera", f"frames[0].cameras.{cameras[-1]}"),
+        "extra_camera": (wrap(set_path(f(), ["cameras", "CAM_ROOF"], frame["cameras"]["CAM_FRONT"])), 422, "unknown_camera", "frames[0].cameras.CAM_ROOF"),
+        "wrong_image_size": (wrap(set_path(f(), CAM + ["image"], odd_png)), 422, "wrong_image_size", "frames[0].cameras.CAM_FRONT.image"),
+        "undecodable_image": (wrap(set_path(f(), CAM + ["image"], b64(b"\x89PNG\r\n\x1a\nbroken"))), 422, "bad_image", "frames[0].cameras.CAM_FRONT.image"),
+        "bad_base64": (wrap(set_path(f(), CAM + ["image"], "%%%")), 422, "bad_image", "frames[0].cameras.CAM_FRONT.image"),
+        "too_many_pixels": (wrap(set_path(f(), CAM + ["image"], big_png)), 413, "too_many_pixels", "frames[0].cameras.CAM_FRONT.image"),
+        "non_finite_pose": ((inf_pose.encode(), "application/json"), 422, "bad_pose", "frames[0].ego_to_global[0][3]"),
+        "non_finite_pose_msgpack": ((msgpack.packb(wrap(nan_mp)), "application/msgpack"), 422, "bad_pose", "frames[0].ego_to_global[0][3]"),
+        "non_rigid_pose": (wrap(set_path(f(), ["ego_to_global"], scaled_pose(1.2))), 422, "bad_pose", "frames[0].ego_to_global"),
+        "non_rigid_cam_to_ego": (wrap(set_path(f(), CAM + ["cam_to_ego"], scaled_pose(0.5))), 422, "bad_pose", "frames[0].cameras.CAM_FRONT.cam_to_ego"),
+        "negative_focal": (wrap(set_path(f(), CAM + ["intrinsics", 0, 0], -500.0)), 422, "bad_intrinsics", "frames[0].cameras.CAM_FRONT.intrinsics"),
+        "skewed_intrinsics": (wrap(set_path(f(), CAM + ["intrinsics", 2, 0], 0.5)), 422, "bad_intrinsics", "frames[0].cameras.CAM_FRONT.intrinsics"),
+        "intrinsics_shape": (wrap(set_path(f(), CAM + ["intrinsics"], [[1.0, 0.0, 1.0]])), 422, "bad_intrinsics", "frames[0].cameras.CAM_FRONT.intrinsics"),
+        "unknown_command": (wrap(set_path(f(), ["command"], "reverse")), 422, "unknown_command", "frames[0].command"),
+        "command_out_of_range": (wrap(set_path(f(), ["command"], 3)), 422, "unknown_command", "frames[0].command"),
+        "bad_session_id": (wrap(set_path(f(), ["session_id"], "car 1/../x")), 422, "bad_session_id", "frames[0].session_id"),
+        "unknown_field": (wrap(set_path(f(), ["speed"], 3.0)), 422, "unknown_field", "frames[0].speed"),
+        "missing_timestamp": (wrap(set_path(f(), ["timestamp"], delete=True)), 422, "missing_field", "frames[0].timestamp"),
+        "ego_status_length": (wrap(set_path(f(), ["ego_status"], [0.0] * 8)), 422, "bad_ego_status", "frames[0].ego_status"),
+        "raw_pixels_short": ((msgpack.packb(wrap(raw_short)), "application/msgpack"), 422, "bad_image", "frames[0].cameras.CAM_FRONT.pixels.data"),
+        "oversized_body": ((b" " * 4_000_001, "application/json"), 413, "payload_too_large", None),
+        "too_many_frames": (wrap(*[f() for _ in range(5)]), 413, "too_many_frames", "frames"),
+        "second_frame_bad": (wrap(f(), set_path(copy.deepcopy(later), ["cameras", cameras[0]], delete=True)), 422, "missing_camera", f"frames[1].cameras.{cameras[0]}"),
+        "other_session_bad": (wrap(other, set_path(f(), CAM + ["image"], odd_png)), 422, "wrong_image_size", "frames[1].cameras.CAM_FRONT.image"),
+        "out_of_order": (wrap(set_path(f(), ["timestamp"], 1.2)), 409, "out_of_order", "frames[0].timestamp"),
+        "duplicate_timestamp": (wrap(set_path(f(), ["timestamp"], 1.5)), 409, "duplicate_timestamp", "frames[0].timestamp"),
+        "duplicate_in_request": (wrap(f(), f()), 409, "duplicate_timestamp", "frames[1].timestamp"),
+        "order_with_new_session": (wrap(other, set_path(f(), ["timestamp"], 1.0)), 409, "out_of_order", "frames[1].timestamp"),
+    }
+
+
+def frame_msgpack_from(frame: dict) -> dict:
+    """The frame for msgpack with CAM_FRONT as raw pixels one byte short."""
+    out = copy.deepcopy(frame)
+    for cam in out["cameras"].values():
+        cam["image"] = base64.b64decode(cam["image"])
+    cam = out["cameras"]["CAM_FRONT"]
+    del cam["image"]
+    cam["pixels"] = {"shape": [96, 256, 3], "data": bytes(96 * 256 * 3 - 1)}
+    return out
+
+
+CASES = [
+    "bad_json", "bad_msgpack", "not_an_object", "media_type", "missing_camera", "extra_camera", "wrong_image_size",
+    "undecodable_image", "bad_base64", "too_many_pixels", "non_finite_pose", "non_finite_pose_msgpack", "non_rigid_pose",
+    "non_rigid_cam_to_ego", "negative_focal", "skewed_intrinsics", "intrinsics_shape", "unknown_command",
+    "command_out_of_range", "bad_session_id", "unknown_field", "missing_timestamp", "ego_status_length",
+    "raw_pixels_short", "oversized_body", "too_many_frames", "second_frame_bad", "other_session_bad", "out_of_order",
+    "duplicate_timestamp", "duplicate_in_request", "order_with_new_session",
+]  # fmt: skip
+
+
+def state(client: TestClient) -> tuple:
+    store = client.app.state.service.store
+    return client.get("/v1/sessions/s?digest=true").json()["digest"], store.ids()
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_bad_input_gets_4xx_and_changes_nothing(strict, warp_model, case):
+    client, frames = strict
+    other = frame_json(frames[0], warp_model.cameras, session_id="brand-new")
+    body, status, code, field = case_bodies(good(strict, warp_model), other, warp_model.cameras)[case]
+    before = state(client)
+    if isinstance(body, tuple):
+        r = client.post("/v1/plan", content=body[0], headers={"Content-Type": body[1]})
+    else:
+        r = client.post("/v1/plan", json=body)
+    assert r.status_code == status, r.text
+    assert set(r.json()) == {"error"}
+    assert r.json()["error"]["code"] == code
+    assert r.json()["error"]["field"] == field
+    assert "Traceback" not in r.text
+    assert r.headers["x-request-id"]
+    assert state(client) == before
+    # and the server is fine: the good frame still goes through afterwards (then is undone by a fresh session)
+
+
+def test_server_still_plans_after_bad_input(strict, warp_model):
+    client, _ = strict
+    body = {"frames": [good(strict, warp_model, session_id="after-bad")]}
+    assert client.post("/v1/plan", json=body).status_code == 200
+
+
+def test_path_errors(strict):
+    client, _ = strict
+    r = client.get("/v1/sessions/bad%20id")
+    assert (r.status_code, r.json()["error"]["code"], r.json()["error"]["field"]) == (422, "bad_session_id", "session_id")
+    r = client.get("/v1/sessions/nobody")
+    assert (r.status_code, r.json()["error"]["code"]) == (404, "session_not_found")
+    r = client.get("/v2/nothing")
+    assert (r.status_code, r.json()["error"]["code"]) == (404, "not_found")
+    r = client.get("/v1/plan")
+    assert (r.status_code, r.json()["error"]["code"]) == (405, "method_not_allowed")
+    r = client.get("/v1/sessions/s", params={"digest": "maybe"})
+    assert (r.status_code, r.json()["error"]["field"]) == (422, "digest")
+
+
+def test_failures_are_counted_by_reason(strict):
+    client, _ = strict
+    text = client.get("/metrics").text
+    assert 'resworld_failures_total{reason="wrong_image_size"}' in text
+    assert 'resworld_requests_total{endpoint="plan",status="422"}' in text
+
+
+# --------------------------------------------------------------------------- contract
+
+
+def test_health_model_docs_request_id(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").json()["ready"] is True
+    info = client.get("/v1/model").json()
+    assert info["hash"] == warp_model.manifest.model_hash
+    assert info["trained"] is False and info["weights_source"] == "random-init seed 0"
+    assert info["temporal_mode"] == "warp" and info["cameras"] == warp_model.cameras
+    assert info["waypoint_times_s"] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    spec = client.get("/openapi.json").json()
+    assert {"/v1/plan", "/plan", "/v1/sessions/{session_id}", "/v1/model", "/readyz"} <= set(spec["paths"])
+    assert {"PlanRequest", "CameraInput", "FrameResult", "ErrorResponse"} <= set(spec["components"]["schemas"])
+    assert client.get("/docs").status_code == 200
+    r = client.get("/healthz", headers={"X-Request-ID": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+    assert len(client.get("/nope").headers["x-request-id"]) == 32
+
+
+def test_plan_alias_reply_and_timing(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    f = drive(warp_model.cfg, [0.0], seed=3)[0]
+    r = client.post("/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="alias")]})
+    assert r.status_code == 200, r.text
+    res = r.json()["results"][0]
+    assert res["modes"] is None
+    assert np.array(res["final_waypoints"]).shape == (6, 2)
+    assert res["model"] == {"name": "resworld-tiny", "version": warp_model.manifest.model_version, "hash": warp_model.manifest.model_hash}
+    assert res["history"] == {
+        "frames": [
+            {"slot": 0, "target_timestamp": 0.0, "timestamp": 0.0, "stand_in": False},
+            {"slot": 1, "target_timestamp": -0.5, "timestamp": 0.0, "stand_in": True},
+            {"slot": 2, "target_timestamp": -1.0, "timestamp": 0.0, "stand_in": True},
+        ],
+        "reset": True,
+        "reset_reason": "session_start",
+        "history_length": 1,
+    }
+    timing = res["timing"]
+    assert set(timing) == {"decode_ms", "queue_ms", "image_ms", "bev_ms", "head_ms", "total_ms", "batch_size"}
+    assert timing["total_ms"] >= timing["image_ms"] + timing["bev_ms"] + timing["head_ms"] > 0
+
+
+def test_ordering_reset_gap_jump(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    frames = drive(warp_model.cfg, [0.0, 0.5, 5.0, 5.5], seed=4)
+    post = lambda f, **kw: client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="o", **kw)]})  # noqa: E731
+    assert post(frames[0]).status_code == 200
+    assert post(frames[1]).json()["results"][0]["history"]["reset"] is False
+    assert post(frames[1]).status_code == 409
+    # a client reset restarts the clock: an earlier time is fine
+    res = post(frames[0], reset=True).json()["results"][0]
+    assert res["history"]["reset_reason"] == "client_reset" and res["history"]["history_length"] == 1
+    assert post(frames[1]).status_code == 200
+    res = post(frames[2]).json()["results"][0]  # 4.5 s later
+    assert res["history"]["reset_reason"] == "gap"
+    jumped = copy.deepcopy(frames[3])
+    jumped.pose = frames[3].pose @ pose(300.0, 0.0, 0.0)
+    res = post(jumped).json()["results"][0]
+    assert res["history"]["reset_reason"] == "pose_jump"
+    info = client.get("/v1/sessions/o").json()
+    assert info["frames_seen"] == 6 and info["resets"] == 4 and info["history_length"] == 1
+    assert metric(client, "resworld_history_resets_total", reason="pose_jump") == 1
+
+
+def test_memory_is_bounded_and_reported(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    times = twelve_hz(20, seed=5)
+    frames = drive(warp_model.cfg, times, seed=5)
+    for f in frames:
+        assert client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="mem")]}).status_code == 200
+    info = client.get("/v1/sessions/mem").json()
+    horizon = 2 * 0.5 + 0.15
+    assert info["history_length"] == sum(1 for t in times if t >= times[-1] - horizon - 1e-9)
+    bev = 64 * 32 * 32 * 4
+    assert bev * info["history_length"] <= info["cached_bytes"] <= (bev + 1024) * info["history_length"]
+    assert metric(client, "resworld_cached_bytes") == info["cached_bytes"]
+
+
+def test_delete_session(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    f = drive(warp_model.cfg, [0.0], seed=6)[0]
+    client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="d")]})
+    r = client.delete("/v1/sessions/d")
+    assert r.status_code == 200 and r.json()["deleted"] and r.json()["freed_bytes"] > 0
+    assert client.get("/v1/sessions/d").status_code == 404
+    assert client.delete("/v1/sessions/d").status_code == 404
+
+
+def test_ttl_eviction(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2, session_ttl_s=0.3, sweep_interval_s=0.05)
+    f = drive(warp_model.cfg, [0.0], seed=6)[0]
+    assert client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="ttl")]}).status_code == 200
+    assert client.get("/v1/sessions/ttl").status_code == 200
+    time.sleep(0.6)
+    assert client.get("/v1/sessions/ttl").status_code == 404
+    assert metric(client, "resworld_session_evictions_total", reason="ttl") == 1
+    assert metric(client, "resworld_active_sessions") == 0
+
+
+def test_session_cap(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2, max_sessions=2)
+    f = drive(warp_model.cfg, [0.0], seed=6)[0]
+    post = lambda sid: client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id=sid)]})  # noqa: E731
+    assert post("a").status_code == 200 and post("b").status_code == 200
+    r = post("c")
+    assert (r.status_code, r.json()["error"]["code"]) == (503, "too_many_sessions")
+    assert r.headers["retry-after"]
+    assert client.get("/v1/sessions/c").status_code == 404
+    client.delete("/v1/sessions/a")
+    assert post("c").status_code == 200
+
+
+def test_api_key(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2, api_key="s3cret")
+    r = client.get("/v1/model")
+    assert (r.status_code, r.json()["error"]["code"]) == (401, "unauthorized")
+    assert r.headers["www-authenticate"] == "Bearer"
+    assert client.get("/v1/model", headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert client.get("/v1/model", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+    assert client.post("/plan", json={}).status_code == 401
+    assert client.get("/healthz").status_code == 200 and client.get("/readyz").status_code == 200
+
+
+# --------------------------------------------------------------------------- batching and overload
+
+
+def test_two_sessions_share_a_batch_and_answer_as_alone(any_model, client_factory):
+    """Both temporal modes: in project mode the bev stage runs B x T frames in one call."""
+    client = client_factory(any_model.model_dir, max_batch_size=4, max_queue_delay_ms=300.0)
+    fa, fb = drive(any_model.cfg, [0.0, 0.5], seed=8), drive(any_model.cfg, [0.0, 0.5], seed=9)
+    cams = any_model.cameras
+    together = []
+    for i in range(2):
+        r = client.post("/v1/plan", json={"frames": [frame_json(fa[i], cams, session_id="A"), frame_json(fb[i], cams, session_id="B")]})
+        assert r.status_code == 200, r.text
+        together.append(r.json()["results"])
+        assert [res["timing"]["batch_size"] for res in together[-1]] == [2, 2]
+    for sid, frames, col in (("A2", fa, 0), ("B2", fb, 1)):
+        for i in range(2):
+            res = client.post("/v1/plan", json={"frames": [frame_json(frames[i], cams, session_id=sid)]}).json()["results"][0]
+            assert res["timing"]["batch_size"] == 1
+            np.testing.assert_allclose(res["final_waypoints"], together[i][col]["final_waypoints"], atol=1e-5)
+            np.testing.assert_allclose(res["prior_waypoints"], together[i][col]["prior_waypoints"], atol=1e-5)
+
+
+def test_concurrent_requests_are_batched(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=4, max_queue_delay_ms=300.0)
+    frames = drive(warp_model.cfg, [0.0, 0.5, 1.0], seed=10)
+    bodies = [{"frames": [frame_json(f, warp_model.cameras, session_id=f"c{i}")]} for i, f in enumerate(frames)]
+    results: list = [None] * 3
+
+    def post(i):
+        results[i] = client.post("/v1/plan", json=bodies[i])
+
+    threads = [threading.Thread(target=post, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    sizes = [r.json()["results"][0]["timing"]["batch_size"] for r in results]
+    assert max(sizes) >= 2, sizes
+    assert "resworld_batch_size_bucket" in client.get("/metrics").text
+
+
+def test_full_queue_gets_503_and_changes_nothing(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=1, max_queue_size=1, max_queue_delay_ms=0.0, retry_after_s=2)
+    frames = drive(warp_model.cfg, [0.0] * 4, seed=11)
+    body = {"frames": [frame_json(f, warp_model.cameras, session_id=f"q{i}") for i, f in enumerate(frames)]}
+    r = client.post("/v1/plan", json=body)
+    assert (r.status_code, r.json()["error"]["code"]) == (503, "queue_full")
+    assert r.headers["retry-after"] == "2"
+    assert len(client.app.state.service.store) == 0
+    assert metric(client, "resworld_failures_total", reason="queue_full") == 1
+
+
+def test_readiness_waits_for_warm_up(warp_model, client_factory, monkeypatch):
+    gate = threading.Event()
+    original = Engine.warm_up
+
+    def slow_warm_up(self, batch_sizes=(1,)):
+        assert gate.wait(30), "test never opened the gate"
+        original(self, batch_sizes)
+
+    monkeypatch.setattr(Engine, "warm_up", slow_warm_up)
+    client = client_factory(warp_model.model_dir, ready=False, max_batch_size=2)
+    deadline = time.monotonic() + 30
+    while client.get("/readyz").json()["status"] != "warming_up" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    r = client.get("/readyz")
+    assert r.status_code == 503 and r.json() == {"ready": False, "status": "warming_up", "detail": None}
+    assert client.get("/healthz").status_code == 200
+    assert client.get("/v1/model").status_code == 200
+    f = drive(warp_model.cfg, [0.0], seed=12)[0]
+    r = client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="early")]})
+    assert (r.status_code, r.json()["error"]["code"]) == (503, "not_ready")
+    assert metric(client, "resworld_ready") == 0
+    gate.set()
+    wait_ready(client)
+    assert client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="early")]}).status_code == 200
+    assert metric(client, "resworld_ready") == 1
+
+
+def test_inference_failure_is_a_500_envelope(warp_model, client_factory, monkeypatch):
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    frames = drive(warp_model.cfg, [0.0, 0.5], seed=13)
+    client.post("/v1/plan", json={"frames": [frame_json(frames[0], warp_model.cameras, session_id="x")]})
+    before = client.get("/v1/sessions/x?digest=true").json()["digest"]
+    engine = client.app.state.service.engine
+
+    def broken(jobs):
+        raise RuntimeError("onnxruntime exploded")
+
+    monkeypatch.setattr(engine, "run_batch", broken)
+    r = client.post("/v1/plan", json={"frames": [frame_json(frames[1], warp_model.cameras, session_id="x")]})
+    assert (r.status_code, r.json()["error"]["code"]) == (500, "internal")
+    assert "exploded" not in r.text and "Traceback" not in r.text
+    assert client.get("/v1/sessions/x?digest=true").json()["digest"] == before
+
+
+def test_metrics_are_per_app(warp_model, client_factory):
+    a = client_factory(warp_model.model_dir, max_batch_size=2)
+    b = client_factory(warp_model.model_dir, max_batch_size=2)
+    a.get("/healthz")
+    a.get("/healthz")
+    assert metric(a, "resworld_requests_total", endpoint="healthz", status="200") == 2
+    assert 'endpoint="healthz"' not in b.get("/metrics").text
+    for name in ("resworld_queue_seconds", "resworld_stage_seconds", "resworld_request_latency_seconds", "resworld_batch_size",
+                 "resworld_active_sessions", "resworld_cached_bytes", "resworld_session_evictions_total", "resworld_failures_total"):
+        assert name in a.get("/metrics").text

@@ -1,0 +1,90 @@
+"""Image decoding: exact PNG, JPEG via simplejpeg, size checks before decoding."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import simplejpeg
+from PIL import Image
+
+from service.decode import decode_image, raw_pixels
+from service.errors import InvalidInput, PayloadTooLarge
+
+HW = (24, 40)
+FIELD = "frames[0].cameras.CAM_FRONT.image"
+
+
+def png(image: np.ndarray, mode: str | None = None) -> bytes:
+    buf = io.BytesIO()
+    img = Image.fromarray(image)
+    if mode:
+        img = img.convert(mode)
+    img.save(buf, format="PNG")
+    return buf.getvalue()
+
+
+@pytest.fixture
+def image():
+    return np.random.default_rng(0).integers(0, 256, (*HW, 3), dtype=np.uint8)
+
+
+def test_png_is_lossless(image):
+    out = decode_image(png(image), HW, 10**6, FIELD)
+    assert out.dtype == np.uint8 and out.flags.c_contiguous
+    np.testing.assert_array_equal(out, image)
+
+
+@pytest.mark.parametrize("mode", ["L", "RGBA", "P"])
+def test_png_modes_become_rgb(image, mode):
+    out = decode_image(png(image, mode), HW, 10**6, FIELD)
+    assert out.shape == (*HW, 3)
+
+
+def test_jpeg(image):
+    data = simplejpeg.encode_jpeg(image, quality=95, colorspace="RGB")
+    out = decode_image(data, HW, 10**6, FIELD)
+    assert out.shape == (*HW, 3)
+    assert np.abs(out.astype(int) - image.astype(int)).mean() < 40  # lossy, but the same picture
+
+
+def test_wrong_size(image):
+    with pytest.raises(InvalidInput) as info:
+        decode_image(png(image[:-1]), HW, 10**6, FIELD)
+    assert (info.value.code, info.value.field, info.value.status) == ("wrong_image_size", FIELD, 422)
+    with pytest.raises(InvalidInput):
+        decode_image(simplejpeg.encode_jpeg(np.ascontiguousarray(image[:, :-8])), HW, 10**6, FIELD)
+
+
+def test_too_many_pixels_is_refused_from_the_header(image):
+    with pytest.raises(PayloadTooLarge) as info:
+        decode_image(png(image), HW, HW[0] * HW[1] - 1, FIELD)
+    assert (info.value.code, info.value.status) == ("too_many_pixels", 413)
+
+
+@pytest.mark.parametrize(
+    "data",
+    [b"", b"GIF89a....", b"\x89PNG\r\n\x1a\n" + b"\x00" * 40, b"\xff\xd8\xff" + b"\x00" * 40],
+)
+def test_undecodable(data):
+    with pytest.raises(InvalidInput) as info:
+        decode_image(data, HW, 10**6, FIELD)
+    assert (info.value.code, info.value.field) == ("bad_image", FIELD)
+
+
+def test_truncated_files(image):
+    for data in (png(image)[:-40], simplejpeg.encode_jpeg(image)[:60]):
+        with pytest.raises(InvalidInput) as info:
+            decode_image(data, HW, 10**6, FIELD)
+        assert info.value.code == "bad_image"
+
+
+def test_raw_pixels(image):
+    np.testing.assert_array_equal(raw_pixels([*HW, 3], image.tobytes(), HW, 10**6, "p"), image)
+    with pytest.raises(InvalidInput) as info:
+        raw_pixels([*HW, 3], image.tobytes()[:-1], HW, 10**6, "p")
+    assert info.value.field == "p.data"
+    with pytest.raises(InvalidInput) as info:
+        raw_pixels([HW[0], HW[1], 4], image.tobytes(), HW, 10**6, "p")
+    assert info.value.field == "p.shape"

@@ -1,0 +1,109 @@
+"""Frame checks that need the manifest or geometry (no model needed)."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from resworld.geometry import can_bus_row
+from service.errors import InvalidInput, PayloadTooLarge
+from service.schemas import PlanFrame
+from service.validation import InputSpec, check_intrinsics, prepare_frame
+
+CAMS = ("CAM_A", "CAM_B")
+HW = (8, 12)
+SPEC = InputSpec(CAMS, HW, 10_000)
+K = [[10.0, 0.0, 6.0], [0.0, 10.0, 4.0], [0.0, 0.0, 1.0]]
+
+
+def png(h=HW[0], w=HW[1], value=7) -> str:
+    buf = io.BytesIO()
+    Image.fromarray(np.full((h, w, 3), value, np.uint8)).save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def frame(**changes) -> dict:
+    f = {
+        "session_id": "s",
+        "timestamp": 0.0,
+        "command": 2,
+        "ego_to_global": np.eye(4).tolist(),
+        "cameras": {c: {"image": png(value=i), "intrinsics": K, "cam_to_ego": np.eye(4).tolist()} for i, c in enumerate(CAMS)},
+    }
+    f.update(changes)
+    return f
+
+
+def prepare(f: dict):
+    return prepare_frame(PlanFrame.model_validate_json(json.dumps(f)), SPEC, "frames[0]")
+
+
+def test_good_frame_in_manifest_order():
+    f = frame()
+    f["cameras"] = dict(reversed(list(f["cameras"].items())))  # order in the request does not matter
+    out, ms = prepare(f)
+    assert out.images.shape == (2, *HW, 3) and ms >= 0
+    assert out.images[0, 0, 0, 0] == 0 and out.images[1, 0, 0, 0] == 1  # CAM_A first, as the manifest says
+    np.testing.assert_array_equal(out.post_rot, np.repeat(np.eye(3)[None], 2, 0))
+    np.testing.assert_array_equal(out.post_tran, np.zeros((2, 3)))
+    np.testing.assert_array_equal(out.can_bus_row, can_bus_row(np.eye(4)))
+
+
+def cam_change(name: str, **changes) -> dict:
+    f = frame()
+    f["cameras"][name].update(changes)
+    return f
+
+
+def rotated_pose(deg: float = 0.0, scale: float = 1.0) -> list:
+    p = np.eye(4)
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    p[:2, :2] = [[c * scale, -s], [s, c]]
+    return p.tolist()
+
+
+@pytest.mark.parametrize(
+    "f,code,field",
+    [
+        ({**frame(), "cameras": {"CAM_A": frame()["cameras"]["CAM_A"]}}, "missing_camera", "frames[0].cameras.CAM_B"),
+        ({**frame(), "cameras": {**frame()["cameras"], "CAM_Z": frame()["cameras"]["CAM_A"]}}, "unknown_camera", "frames[0].cameras.CAM_Z"),
+        (frame(ego_to_global=rotated_pose(scale=1.1)), "bad_pose", "frames[0].ego_to_global"),
+        (frame(ego_to_global=(np.eye(4) * 2).tolist()), "bad_pose", "frames[0].ego_to_global"),
+        (frame(ego_to_global=np.diag([1.0, 1.0, -1.0, 1.0]).tolist()), "bad_pose", "frames[0].ego_to_global"),
+        (cam_change("CAM_B", cam_to_ego=rotated_pose(scale=0.5)), "bad_pose", "frames[0].cameras.CAM_B.cam_to_ego"),
+        (cam_change("CAM_A", intrinsics=[[-10.0, 0, 6], [0, 10, 4], [0, 0, 1]]), "bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics"),
+        (cam_change("CAM_A", intrinsics=[[10.0, 0, 6], [0, 0, 4], [0, 0, 1]]), "bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics"),
+        (cam_change("CAM_A", intrinsics=[[10.0, 0, 6], [0, 10, 4], [0, 0, 2]]), "bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics"),
+        (cam_change("CAM_A", intrinsics=[[10.0, 1, 6], [0, 10, 4], [0, 0, 1]]), "bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics"),
+        (cam_change("CAM_A", post_rot=np.zeros((3, 3)).tolist()), "bad_augmentation", "frames[0].cameras.CAM_A.post_rot"),
+        (cam_change("CAM_B", image=png(h=9)), "wrong_image_size", "frames[0].cameras.CAM_B.image"),
+        (cam_change("CAM_B", image=base64.b64encode(b"not an image").decode()), "bad_image", "frames[0].cameras.CAM_B.image"),
+    ],
+)
+def test_bad_frames(f, code, field):
+    with pytest.raises(InvalidInput) as info:
+        prepare(f)
+    assert (info.value.code, info.value.field, info.value.status) == (code, field, 422)
+
+
+def test_too_many_pixels():
+    with pytest.raises(PayloadTooLarge) as info:
+        prepare(cam_change("CAM_A", image=png(h=1000, w=100)))
+    assert (info.value.code, info.value.field, info.value.status) == ("too_many_pixels", "frames[0].cameras.CAM_A.image", 413)
+
+
+def test_raw_pixels():
+    data = np.arange(HW[0] * HW[1] * 3, dtype=np.uint8).tobytes()
+    out, _ = prepare(cam_change("CAM_A", image=None, pixels={"shape": [*HW, 3], "data": base64.b64encode(data).decode()}))
+    assert out.images[0].tobytes() == data
+
+
+def test_intrinsics_helper():
+    check_intrinsics(np.array(K), "k")
+    with pytest.raises(InvalidInput):
+        check_intrinsics(np.full((3, 3), np.nan), "k")
