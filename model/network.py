@@ -87,8 +87,13 @@ class ResWorld(nn.Module):
         post_rot: torch.Tensor,  # (B, T, N, 3, 3)
         post_tran: torch.Tensor,  # (B, T, N, 3)
         ego_to_global: torch.Tensor,  # (B, T, 4, 4) float64
+        history_grad: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Image and bev stages for every frame -> bev (B, T, E, Hb, Wb), depth (B, T, N, D, Hf, Wf), frame_to_current."""
+        """Image and bev stages for every frame -> bev (B, T, E, Hb, Wb), depth (B, T, N, D, Hf, Wf), frame_to_current.
+
+        ``history_grad=False`` encodes the history frames without gradient, as the
+        released training does (a third of the backward cost at k = 2).
+        """
         t = images.shape[1]
         flags = self.cfg.flags
         frame_to_current, cam_to_current = frame_transforms(ego_to_global, cam_to_ego)
@@ -98,8 +103,9 @@ class ResWorld(nn.Module):
             # released quirk: the camera vector uses the current frame's extrinsics for every frame
             cam_vec = cam_to_ego[:, 0] if flags.camera_vector == "key" else cam_to_ego[:, f]
             target = cam_to_current[:, f] if flags.temporal_mode == "project" else cam_to_ego[:, f]
-            img = self.image_stage(images[:, f], intrinsics[:, f], cam_vec, post_rot[:, f], post_tran[:, f])
-            bevs.append(self.bev_stage(img.frustum, intrinsics[:, f], target, post_rot[:, f], post_tran[:, f]).bev)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and (history_grad or f == 0)):
+                img = self.image_stage(images[:, f], intrinsics[:, f], cam_vec, post_rot[:, f], post_tran[:, f])
+                bevs.append(self.bev_stage(img.frustum, intrinsics[:, f], target, post_rot[:, f], post_tran[:, f]).bev)
             depths.append(img.depth)
         return torch.stack(bevs, 1), torch.stack(depths, 1), frame_to_current
 

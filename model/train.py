@@ -42,6 +42,8 @@ class TrainConfig:
         warmup_steps, warmup_ratio: linear warm-up from ``lr * warmup_ratio``.
         ema_decay, ema_ramp: EMA decay ``ema_decay * (1 - exp(-updates / ema_ramp))``.
         depth_loss: add the depth BCE (needs depth maps in the samples).
+        history_grad: backpropagate through the history frames' stages too (the
+            released training encodes them under no_grad).
         seed: seeds torch, numpy and the sample order.
         checkpoint_every: steps between resumable checkpoints.
     """
@@ -57,6 +59,7 @@ class TrainConfig:
     ema_decay: float = 0.999
     ema_ramp: float = 200.0
     depth_loss: bool = True
+    history_grad: bool = False
     seed: int = 0
     checkpoint_every: int = 200
     log_every: int = 10
@@ -124,12 +127,12 @@ def sample_order(n: int, steps: int, batch: int, seed: int) -> np.ndarray:
     return order.reshape(steps, batch)
 
 
-def step_loss(model: ResWorld, batch: dict[str, torch.Tensor], use_depth: bool):
+def step_loss(model: ResWorld, batch: dict[str, torch.Tensor], use_depth: bool, history_grad: bool = False):
     cfg = model.cfg
     inputs = {k: batch[k] for k in SAMPLE_KEYS}
     bev, depth, frame_to_current = model.encode_frames(
         inputs["images"], inputs["intrinsics"], inputs["cam_to_ego"], inputs["post_rot"], inputs["post_tran"],
-        inputs["ego_to_global"],
+        inputs["ego_to_global"], history_grad=history_grad,
     )  # fmt: skip
     warp = frame_to_current if cfg.flags.temporal_mode == "warp" else None
     out = model.head(bev, inputs["can_bus"], inputs["command"], warp)
@@ -217,7 +220,7 @@ class Trainer:
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
             batch = collate([self.samples[i] for i in self.order[step]])
-            losses = step_loss(self.model, batch, tc.depth_loss)
+            losses = step_loss(self.model, batch, tc.depth_loss, tc.history_grad)
             self.optimizer.zero_grad(set_to_none=True)
             losses.total.backward()
             grad_norm = float(nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip))

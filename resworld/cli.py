@@ -15,6 +15,13 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "model-info": ("model.cli_info", "state_dict entry and parameter counts of a config"),
     "convert-checkpoint": ("model.cli_convert", "convert an authors' .pth checkpoint to safetensors"),
+    "train": ("model.cli_train", "train on the synthetic world (optionally generating it first)"),
+    "eval": ("model.cli_eval", "open-loop L2 and collision rate of a checkpoint or exported model"),
+    "export": ("export.cli", "export a model to ONNX stage graphs with a manifest"),
+    "synth": ("clients.world.cli", "generate a synthetic driving dataset"),
+    "serve": ("service.cli", "serve an exported model over HTTP and websocket"),
+    "loadtest": ("clients.loadtest.cli", "perf_analyzer-style load test of a running service"),
+    "replay-nuscenes": ("clients.nuscenes.cli", "stream a nuScenes scene to the service and report L2"),
 }
 
 

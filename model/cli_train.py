@@ -1,0 +1,81 @@
+"""``resworld train``: generate (optionally) a synthetic dataset, train, evaluate, ship.
+
+    resworld train --config tiny --synth-scenes 60 --synth-seed 0 --data data/synth \
+        --out runs/tiny --steps 2000 --ship weights/tiny.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from dataclasses import fields
+from pathlib import Path
+
+from model.config import CONFIGS, get_config
+from model.train import TrainConfig, Trainer
+
+VARIANTS = {  # the paper's Table 3 ablation
+    "full": {"flags__use_tr_world": True, "flags__use_fgtr": True},
+    "baseline": {"flags__use_tr_world": False, "flags__use_fgtr": False},
+    "tr-world": {"flags__use_tr_world": True, "flags__use_fgtr": False},
+    "fgtr": {"flags__use_tr_world": False, "flags__use_fgtr": True},
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="tiny", choices=sorted(CONFIGS))
+    parser.add_argument("--data", required=True, help="synthetic dataset directory (written first if --synth-scenes)")
+    parser.add_argument("--out", required=True, help="run directory (resumes if it holds last.pt)")
+    parser.add_argument("--synth-scenes", type=int, default=0, help="generate this many scenes into --data first")
+    parser.add_argument("--synth-seed", type=int, default=0)
+    parser.add_argument("--synth-frames", type=int, default=None, help="keyframes per scene")
+    parser.add_argument("--variant", choices=sorted(VARIANTS), default="full")
+    parser.add_argument("--temporal-mode", choices=["project", "warp"], default=None)
+    parser.add_argument("--ego-status", action=argparse.BooleanOptionalAction, default=None)
+    parser.add_argument("--future-supervision", action="store_true")
+    parser.add_argument("--ship", default=None, help="copy the EMA checkpoint here when done")
+    parser.add_argument("--no-eval", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+    for f in fields(TrainConfig):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None, dest=f"tc_{f.name}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from clients.world import RenderConfig, SynthDataset, write_dataset
+    from model.data import SampleTable
+    from model.evaluate import evaluate, markdown_table, torch_planner
+
+    start = time.perf_counter()
+    cfg = get_config(args.config).replace(**VARIANTS[args.variant])
+    if args.temporal_mode:
+        cfg = cfg.replace(flags__temporal_mode=args.temporal_mode)
+    if args.ego_status is not None:
+        cfg = cfg.replace(flags__ego_status=args.ego_status)
+    if args.future_supervision:
+        cfg = cfg.replace(flags__future_supervision=True)
+    tc = TrainConfig(**{f.name: getattr(args, f"tc_{f.name}") for f in fields(TrainConfig) if getattr(args, f"tc_{f.name}") is not None})
+    if args.synth_scenes:
+        if not (Path(args.data) / "index.json").is_file():
+            render = RenderConfig(height=cfg.image.height, width=cfg.image.width)
+            write_dataset(args.data, args.synth_scenes, args.synth_seed, frames_per_scene=args.synth_frames, render=render)
+        print(f"data ready in {time.perf_counter() - start:.0f}s: {args.data}", flush=True)
+    dataset = SynthDataset(args.data)
+    train = SampleTable(dataset, "train", cfg.num_frames - 1)
+    print(f"{len(train)} training samples loaded ({time.perf_counter() - start:.0f}s)", flush=True)
+    trainer = Trainer(cfg, tc, train, args.out)
+    trainer.run(progress=not args.no_progress)
+    out = Path(args.out)
+    if args.ship:
+        Path(args.ship).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "ema.safetensors", args.ship)
+    if not args.no_eval:
+        val = SampleTable(dataset, "val", cfg.num_frames - 1, require_future=True)
+        planner, _ = torch_planner(out / "ema.safetensors")
+        result = evaluate(planner, val)
+        (out / "eval.json").write_text(json.dumps(result, indent=2))
+        (out / "eval.md").write_text(markdown_table(result) + "\n")
+        print(markdown_table(result))
+    print(f"done in {time.perf_counter() - start:.0f}s")
+    return 0

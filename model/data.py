@@ -1,0 +1,67 @@
+"""Training and evaluation samples from a synthetic dataset (``resworld synth``), numpy only.
+
+Every frame of a split is decoded once and kept in memory; a sample is the tuple
+of frame indices [t, t-0.5 s, t-1.0 s] (the current frame standing in for missing
+history, as the released code does), assembled on access into the arrays
+``ResWorld.forward`` and the loss take.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from resworld.geometry import can_bus_matrix
+
+
+class SampleTable(Sequence):
+    """Samples of one split of a :class:`clients.world.SynthDataset`.
+
+    Args:
+        dataset: an opened ``SynthDataset``.
+        split: ``"train"``, ``"val"`` or None for every scene.
+        num_history: k (history frames per sample).
+        require_future: keep only samples with all 6 future steps valid (the metric's rule).
+        wrap_yaw: CAN-bus yaw-difference wrapping (see ``docs/conventions.md``).
+    """
+
+    def __init__(self, dataset: Any, split: str | None, num_history: int = 2, require_future: bool = False, wrap_yaw: bool = True):
+        self.frames: list[Any] = []
+        self.index: list[tuple[int, ...]] = []
+        self.wrap_yaw = wrap_yaw
+        scenes = dataset.split(split) if split else dataset.scene_ids
+        for scene_id in scenes:
+            base = len(self.frames)
+            n = dataset.num_frames(scene_id)
+            self.frames.extend(dataset.frame(scene_id, i) for i in range(n))
+            for i in range(n):
+                frame = self.frames[base + i]
+                if require_future and not bool(np.all(frame.gt_future_valid)):
+                    continue
+                picks = dataset.history_indices(scene_id, i, num_history)
+                self.index.append(tuple(base + j for j, _ in picks))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        frames = [self.frames[j] for j in self.index[i]]
+        cur = frames[0]
+        return {
+            "images": np.stack([f.images for f in frames]),
+            "intrinsics": np.stack([f.intrinsics for f in frames]).astype(np.float32),
+            "cam_to_ego": np.stack([f.cam_to_ego for f in frames]).astype(np.float32),
+            "post_rot": np.stack([f.post_rot for f in frames]).astype(np.float32),
+            "post_tran": np.stack([f.post_tran for f in frames]).astype(np.float32),
+            "ego_to_global": np.stack([f.ego_to_global for f in frames]),
+            "can_bus": can_bus_matrix(np.stack([f.can_bus_row for f in frames]), wrap_yaw=self.wrap_yaw),
+            "command": np.int64(cur.command),
+            "gt_future": cur.gt_future.astype(np.float32),
+            "gt_valid": cur.gt_future_valid.astype(bool),
+            "depth": cur.depth.astype(np.float32),
+            "agent_boxes": cur.agent_boxes,
+            "agent_valid": cur.agent_valid,
+            "agent_class": cur.agent_class,
+        }
