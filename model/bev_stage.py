@@ -59,9 +59,9 @@ class BevBlockStage(nn.Module):
 class FPNLSS(nn.Module):
     """Released FPN_LSS: upsample the deepest map x4, concat with the first, convs."""
 
-    def __init__(self, cin: int, cout: int):
+    def __init__(self, cin: int, cout: int, mid: int):
         super().__init__()
-        mid = cout * 2  # channels_factor = 2 (extra_upsample is set)
+        # released: mid = 2 * cout (channels_factor = 2, because extra_upsample is set)
         self.conv = nn.Sequential(
             nn.Conv2d(cin, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True),
             nn.Conv2d(mid, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True),
@@ -91,7 +91,7 @@ class BevStage(nn.Module):
         c = ic.context_channels
         self.pre_process_net = BevBlockStage(c, [c], [bc.pre_process_blocks], [1])
         self.img_bev_encoder_backbone = BevBlockStage(c, list(bc.encoder_channels), [2, 2, 2], [2, 2, 2])
-        self.img_bev_encoder_neck = FPNLSS(bc.encoder_channels[0] + bc.encoder_channels[2], bc.embed_dims)
+        self.img_bev_encoder_neck = FPNLSS(bc.encoder_channels[0] + bc.encoder_channels[2], bc.embed_dims, bc.neck_mid_channels)
         self.register_buffer("grid_points", bev_grid_points(cfg, bc.rows, bc.cols), persistent=False)
 
     def sampling_grid(

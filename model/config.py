@@ -106,7 +106,7 @@ class BevConfig:
         rows, cols: view-transform grid size.
         pre_process_blocks: BasicBlocks of the per-frame pre-process net.
         encoder_channels: channels of the three encoder stages (stride 2 each).
-        neck_mid_channels: FPN_LSS inner channels.
+        neck_mid_channels: FPN_LSS inner channels (released: 2 x ``embed_dims``).
         embed_dims: BEV embedding channels handed to the head.
     """
 

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: see resworld/cli.py
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 RIG_YAWS_DEG = (55.0, 0.0, -55.0, 110.0, 180.0, -110.0)  # FL, F, FR, BL, B, BR
 

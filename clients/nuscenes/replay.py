@@ -1,0 +1,259 @@
+"""Replay one nuScenes scene through the service and score it against the logged drive.
+
+Per keyframe (sample), following the released test pipeline (reference section 3):
+
+* six cameras (the model's order), each image resized by ``W_net / W_img`` (PIL
+  bicubic) and cropped to its bottom ``H_net`` rows; ``post_rot = diag(s, s, 1)``,
+  ``post_tran = (0, -top, 0)``; intrinsics are the raw ``camera_intrinsic``;
+* ``ego_to_global`` is the ego pose at the first camera's (CAM_FRONT_LEFT) timestamp,
+  the released code's key-ego; each camera's ``cam_to_ego`` is
+  ``inv(E_key) @ E_cam @ sensor_to_ego`` (its own ego pose at its own timestamp), so
+  the service rebuilds the released ``sensor2keyego`` exactly;
+* ego status (accel, rotation rate, velocity) from ``can_bus/<scene>_pose.json`` if
+  present (the first message after the sample time, as the released converter);
+* the ground truth is the next 6 samples' ego positions (ego pose at the sample's
+  LIDAR_TOP time) in the current sample's planning frame (x right, y forward, ego
+  origin, ``resworld.geometry``), as per-step offsets; the command comes from it by
+  :func:`resworld.geometry.command_from_future` (zero-padded past the scene end).
+
+L2 follows the metric (reference section 8.3, VAD "AVG" style): the mean of the
+per-step distances up to 1, 2 and 3 s, over samples with all 6 future steps.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.sdk import COMMANDS, FrameResult, ModelInfo, PlanFrame, camera_input, make_frame
+from resworld.geometry import command_from_future, ego_xy_to_planning, rigid_inverse
+
+from .tables import NuScenesTables, can_bus_ego_status, load_can_bus_pose
+
+FUTURE_STEPS = 6
+HORIZONS_S = (1, 2, 3)
+STEP_S = 0.5
+SAMPLE_CHANNEL = "LIDAR_TOP"  # whose ego pose is "the sample's" pose (the GT's time base)
+
+
+# --------------------------------------------------------------------------- images
+
+
+def resize_crop(image: Any, out_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Released test preprocessing: resize by ``W_out / W``, keep the bottom ``H_out`` rows.
+
+    Returns the uint8 RGB (H_out, W_out, 3) image, ``post_rot`` (3, 3) and ``post_tran`` (3,),
+    mapping original pixels to network pixels: (u', v') = s (u, v) + (0, -top).
+    """
+    from PIL import Image
+
+    img = image if isinstance(image, Image.Image) else Image.fromarray(np.asarray(image))
+    img = img.convert("RGB")
+    out_h, out_w = out_hw
+    width, height = img.size
+    scale = out_w / width
+    resized_h = int(height * scale)
+    if resized_h < out_h:
+        raise ValueError(f"a {width}x{height} image resized to width {out_w} is {resized_h} rows, fewer than the model's {out_h}")
+    top = resized_h - out_h
+    resized = img.resize((out_w, resized_h), Image.Resampling.BICUBIC)
+    pixels = np.asarray(resized.crop((0, top, out_w, resized_h)), dtype=np.uint8)
+    post_rot = np.diag([scale, scale, 1.0])
+    post_tran = np.array([0.0, -float(top), 0.0])
+    return pixels, post_rot, post_tran
+
+
+# --------------------------------------------------------------------------- frames
+
+
+@dataclass
+class ReplayFrame:
+    """One sample, ready to send, with its logged future."""
+
+    index: int
+    sample_token: str
+    timestamp: float  # seconds since the scene's first sample
+    frame: PlanFrame
+    gt_offsets: np.ndarray  # (6, 2) per-step offsets, planning frame, 0 past the scene end
+    gt_valid: np.ndarray  # (6,) bool
+    command: int
+
+    @property
+    def full_future(self) -> bool:
+        return bool(self.gt_valid.all())
+
+
+def future_offsets(current_pose: np.ndarray, future_poses: Sequence[np.ndarray], steps: int = FUTURE_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step offsets (steps, 2) of the future ego positions in the current planning frame, and validity."""
+    to_ego = rigid_inverse(current_pose)
+    positions = np.zeros((steps, 2))
+    valid = np.zeros(steps, dtype=bool)
+    for k, pose in enumerate(future_poses[:steps]):
+        positions[k] = ego_xy_to_planning((to_ego @ pose)[:2, 3])
+        valid[k] = True
+    prev = np.concatenate([np.zeros((1, 2)), positions[:-1]])
+    offsets = np.where(valid[:, None], positions - prev, 0.0)
+    return offsets, valid
+
+
+def scene_frames(
+    tables: NuScenesTables,
+    scene_name: str,
+    info: ModelInfo,
+    session_id: str,
+    can_bus_dir: str | Path | None = None,
+    image_format: str = "jpeg",
+    quality: int = 95,
+    max_frames: int | None = None,
+) -> Iterator[ReplayFrame]:
+    """The scene's samples as request frames for the model ``info`` describes (built lazily)."""
+    from PIL import Image
+
+    scene = tables.scene(scene_name)
+    samples = tables.samples(scene)
+    can = load_can_bus_pose(can_bus_dir if can_bus_dir is not None else tables.dataroot / "can_bus", scene_name)
+    out_hw = (int(info.image_height), int(info.image_width))
+    data = [tables.keyframe_data(s) for s in samples]
+    for i, sd in enumerate(data):
+        missing = [c for c in info.cameras if c not in sd]
+        if missing:
+            raise ValueError(f"sample {samples[i]['token']} has no keyframe {missing[0]} image")
+
+    def sample_pose(j: int) -> np.ndarray:
+        return tables.ego_pose(data[j].get(SAMPLE_CHANNEL) or data[j][info.cameras[0]])
+
+    t0 = samples[0]["timestamp"]
+    count = len(samples) if max_frames is None else min(len(samples), max_frames)
+    for i in range(count):
+        sample, sd = samples[i], data[i]
+        key_pose = tables.ego_pose(sd[info.cameras[0]])
+        to_key = rigid_inverse(key_pose)
+        cams = {}
+        for name in info.cameras:
+            cam_sd = sd[name]
+            with Image.open(tables.dataroot / cam_sd["filename"]) as img:
+                pixels, post_rot, post_tran = resize_crop(img, out_hw)
+            cam_to_key = to_key @ tables.ego_pose(cam_sd) @ tables.sensor_to_ego(cam_sd)
+            cams[name] = camera_input(pixels, tables.intrinsics(cam_sd), cam_to_key, post_rot, post_tran, image_format, quality)
+        offsets, valid = future_offsets(sample_pose(i), [sample_pose(j) for j in range(i + 1, min(i + 1 + FUTURE_STEPS, len(samples)))])
+        command = command_from_future(offsets)
+        ts = (sample["timestamp"] - t0) / 1e6
+        frame = make_frame(session_id, ts, command, key_pose, cams, can_bus_ego_status(can, sample["timestamp"]), reset=i == 0)
+        yield ReplayFrame(i, sample["token"], ts, frame, offsets, valid, command)
+
+
+# --------------------------------------------------------------------------- metric
+
+
+def l2_by_horizon(pred_waypoints: np.ndarray, gt_offsets: np.ndarray) -> dict[str, float]:
+    """VAD-style L2: mean distance over the steps up to each horizon (1, 2, 3 s) and their mean."""
+    pred = np.asarray(pred_waypoints, dtype=np.float64)
+    gt = np.cumsum(np.asarray(gt_offsets, dtype=np.float64), axis=0)
+    d = np.linalg.norm(pred - gt, axis=-1)
+    out = {f"{k}s": float(d[: int(round(k / STEP_S))].mean()) for k in HORIZONS_S}
+    out["avg"] = float(np.mean([out[f"{k}s"] for k in HORIZONS_S]))
+    return out
+
+
+@dataclass
+class FrameScore:
+    index: int
+    sample_token: str
+    timestamp: float
+    command: str
+    final_waypoints: list[list[float]]
+    gt_waypoints: list[list[float]]
+    full_future: bool
+    l2: dict[str, float] | None  # None without all 6 future steps
+    stand_ins: int
+    total_ms: float
+
+
+@dataclass
+class ReplayResult:
+    scene: str
+    version: str
+    session_id: str
+    model: dict[str, Any]
+    frames: list[FrameScore] = field(default_factory=list)
+
+    @property
+    def scored(self) -> list[FrameScore]:
+        return [f for f in self.frames if f.l2 is not None]
+
+    def mean_l2(self) -> dict[str, float] | None:
+        scored = self.scored
+        if not scored:
+            return None
+        return {k: float(np.mean([f.l2[k] for f in scored])) for k in scored[0].l2}  # type: ignore[index]
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["mean_l2"] = self.mean_l2()
+        out["scored_frames"] = len(self.scored)
+        return out
+
+
+def score(frame: ReplayFrame, result: FrameResult) -> FrameScore:
+    pred = np.asarray(result.final_waypoints, dtype=np.float64)
+    return FrameScore(
+        index=frame.index,
+        sample_token=frame.sample_token,
+        timestamp=frame.timestamp,
+        command=COMMANDS[frame.command],
+        final_waypoints=pred.tolist(),
+        gt_waypoints=np.cumsum(frame.gt_offsets, axis=0).tolist(),
+        full_future=frame.full_future,
+        l2=l2_by_horizon(pred, frame.gt_offsets) if frame.full_future else None,
+        stand_ins=sum(1 for s in result.history.frames[1:] if s.stand_in),
+        total_ms=result.timing.total_ms,
+    )
+
+
+def replay(
+    client: Any,
+    tables: NuScenesTables,
+    scene_name: str,
+    transport: str = "http",
+    can_bus_dir: str | Path | None = None,
+    image_format: str = "jpeg",
+    max_frames: int | None = None,
+    session_id: str | None = None,
+    keep_session: bool = False,
+    on_frame: Any = None,
+) -> ReplayResult:
+    """Stream the scene through ``client`` (a :class:`clients.sdk.ResWorldClient`), frame by frame.
+
+    ``on_frame(score)`` is called after each reply (the CLI prints from it).
+    """
+    info = client.model()
+    sid = session_id or f"nuscenes-{scene_name}-{secrets.token_hex(3)}"
+    result = ReplayResult(scene_name, tables.version, sid, {"name": info.name, "version": info.version, "hash": info.hash, "trained": info.trained})
+    frames = scene_frames(tables, scene_name, info, sid, can_bus_dir, image_format, max_frames=max_frames)
+    try:
+        if transport == "ws":
+            with client.stream(sid) as stream:
+                for f in frames:
+                    _record(result, f, stream.send(f.frame), on_frame)
+        else:
+            for f in frames:
+                _record(result, f, client.plan(f.frame), on_frame)
+    finally:
+        if not keep_session:
+            try:
+                client.delete_session(sid)
+            except Exception:  # best effort: the scores are what matters
+                pass
+    return result
+
+
+def _record(result: ReplayResult, frame: ReplayFrame, reply: FrameResult, on_frame: Any) -> None:
+    s = score(frame, reply)
+    result.frames.append(s)
+    if on_frame is not None:
+        on_frame(s)
