@@ -18,7 +18,8 @@ from typing import Any
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 GRAPH_NAMES = ("image_stage", "bev_stage", "head")
-CUSTOM_DOMAIN = "ai.resworld"
+# onnxruntime-extensions registers Python ops in this fixed domain (export/custom_ops.py)
+CUSTOM_DOMAIN = "ai.onnx.contrib"
 
 CONVENTIONS = {
     "ego_frame": "x forward, y left, z up, metres; poses are ego-to-global 4x4",
@@ -94,6 +95,7 @@ class Manifest:
     parity: dict[str, Any] = field(default_factory=dict)
     versions: dict[str, str] = field(default_factory=dict)
     conventions: dict[str, str] = field(default_factory=lambda: dict(CONVENTIONS))
+    exporter: str = "dynamo"  # torch.onnx exporter that wrote the graphs (added after format 1; optional)
     format_version: int = FORMAT_VERSION
 
     @property

@@ -29,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
 
     planner, config = load_planner(args.model, args.threads)
     dataset = SynthDataset(args.data)
-    samples = SampleTable(dataset, None if args.split == "all" else args.split, config["num_frames"] - 1, require_future=True)
+    split = None if args.split == "all" else args.split
+    samples = SampleTable(dataset, split, config["num_frames"] - 1, require_future=True, wrap_yaw=config.get("can_bus_wrap_yaw", True))
     result = evaluate(planner, samples, args.batch_size)
     table = markdown_table(result)
     print(table)

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             write_dataset(args.data, args.synth_scenes, args.synth_seed, frames_per_scene=args.synth_frames, render=render)
         print(f"data ready in {time.perf_counter() - start:.0f}s: {args.data}", flush=True)
     dataset = SynthDataset(args.data)
-    train = SampleTable(dataset, "train", cfg.num_frames - 1)
+    train = SampleTable(dataset, "train", cfg.num_frames - 1, wrap_yaw=cfg.can_bus_wrap_yaw)
     print(f"{len(train)} training samples loaded ({time.perf_counter() - start:.0f}s)", flush=True)
     trainer = Trainer(cfg, tc, train, args.out)
     trainer.run(progress=not args.no_progress)
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         Path(args.ship).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(out / "ema.safetensors", args.ship)
     if not args.no_eval:
-        val = SampleTable(dataset, "val", cfg.num_frames - 1, require_future=True)
+        val = SampleTable(dataset, "val", cfg.num_frames - 1, require_future=True, wrap_yaw=cfg.can_bus_wrap_yaw)
         planner, _ = torch_planner(out / "ema.safetensors")
         result = evaluate(planner, val)
         (out / "eval.json").write_text(json.dumps(result, indent=2))

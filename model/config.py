@@ -211,6 +211,9 @@ class ResWorldConfig:
         history_spacing_s: time between the frames the model was trained on.
         history_tolerance_s: how far a history frame may sit from its target time.
         step_s: time between waypoints.
+        can_bus_wrap_yaw: wrap the CAN-bus yaw difference into (-180, 180] degrees;
+            the released code does not (``docs/conventions.md``). An input
+            convention the model was trained with, so it travels with the config.
     """
 
     name: str = "official"
@@ -218,6 +221,7 @@ class ResWorldConfig:
     history_spacing_s: float = 0.5
     history_tolerance_s: float = 0.15
     step_s: float = 0.5
+    can_bus_wrap_yaw: bool = True
     image: ImageConfig = field(default_factory=ImageConfig)
     bev: BevConfig = field(default_factory=BevConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
@@ -286,7 +290,7 @@ def _build(kind: type, value: Any) -> Any:
 
 def official_config() -> ResWorldConfig:
     """The released model: ResNet-50, 6 x 256 x 704, 256 x 100 x 100 BEV, k = 2."""
-    return ResWorldConfig(name="official")
+    return ResWorldConfig(name="official", can_bus_wrap_yaw=False)
 
 
 def tiny_config() -> ResWorldConfig:

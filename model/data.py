@@ -24,7 +24,7 @@ class SampleTable(Sequence):
         split: ``"train"``, ``"val"`` or None for every scene.
         num_history: k (history frames per sample).
         require_future: keep only samples with all 6 future steps valid (the metric's rule).
-        wrap_yaw: CAN-bus yaw-difference wrapping (see ``docs/conventions.md``).
+        wrap_yaw: CAN-bus yaw-difference wrapping (the config's ``can_bus_wrap_yaw``).
     """
 
     def __init__(self, dataset: Any, split: str | None, num_history: int = 2, require_future: bool = False, wrap_yaw: bool = True):

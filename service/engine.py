@@ -149,6 +149,7 @@ class Engine:
             name: {t.name: np.dtype(t.dtype) for t in graph.inputs} for name, graph in self.manifest.graphs.items()
         }
         self._head_warps = "frame_to_current" in runtime.input_names("head")
+        self._wrap_yaw = bool(self.manifest.config.get("can_bus_wrap_yaw", True))
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
         self._thread: threading.Thread | None = None
 
@@ -284,7 +285,13 @@ class Engine:
         t_bev = time.perf_counter()
 
         can_bus = np.stack(
-            [can_bus_matrix(np.stack([j.frame.can_bus_row] + [h.can_bus_row if h else j.frame.can_bus_row for h in j.history])) for j in jobs]
+            [
+                can_bus_matrix(
+                    np.stack([j.frame.can_bus_row] + [h.can_bus_row if h else j.frame.can_bus_row for h in j.history]),
+                    wrap_yaw=self._wrap_yaw,
+                )
+                for j in jobs
+            ]
         )  # (B, T, 18)
         feeds = {"bev": bev, "can_bus": can_bus, "command": np.array([f.command for f in frames], dtype=np.int64)}
         if self._head_warps:
