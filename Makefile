@@ -28,11 +28,14 @@ test-slow: venv
 test-all: venv
 	$(PY) -m pytest -q
 
-# Export the shipped weights (a seeded random-init tiny model while none are shipped).
-export: venv
+# Export the shipped weights once (again only when the weights or the code change).
+export: $(MODEL_DIR)/manifest.json
+
+$(MODEL_DIR)/manifest.json: $(VENV)/.installed $(wildcard $(WEIGHTS)) $(wildcard model/*.py export/*.py)
 	@if [ -f $(WEIGHTS) ]; then \
 	  $(VENV)/bin/resworld export --config $(CONFIG) --checkpoint $(WEIGHTS) --out $(MODEL_DIR); \
 	else \
+	  echo "no $(WEIGHTS): exporting a seeded random-init $(CONFIG) model (GET /v1/model says trained: false)"; \
 	  $(VENV)/bin/resworld export --config $(CONFIG) --random-init --seed 0 --out $(MODEL_DIR); \
 	fi
 

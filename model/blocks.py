@@ -199,9 +199,12 @@ class DeformableAttention(nn.Module):
     :func:`model.sampling.deform_attention_core`.
     """
 
-    def __init__(self, dims: int, heads: int, points: int):
+    def __init__(self, dims: int, heads: int, points: int, rows: int, cols: int):
         super().__init__()
         self.heads, self.points = heads, points
+        self.rows, self.cols = rows, cols
+        # offsets are in cells; locations in [0, 1] of (columns, rows)
+        self.register_buffer("offset_norm", torch.tensor([float(cols), float(rows)]), persistent=False)
         self.sampling_offsets = nn.Linear(dims, heads * points * 2)
         self.attention_weights = nn.Linear(dims, heads * points)
         self.value_proj = nn.Linear(dims, dims)
@@ -226,22 +229,22 @@ class DeformableAttention(nn.Module):
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
-    def sampling(self, query: torch.Tensor, reference: torch.Tensor, rows: int, cols: int):
+    def sampling(self, query: torch.Tensor, reference: torch.Tensor):
         """Sampling locations (B, Q, heads, P, 2) and weights (B, Q, heads, P)."""
         b, q, _ = query.shape
         offsets = self.sampling_offsets(query).view(b, q, self.heads, self.points, 2)
         weights = self.attention_weights(query).view(b, q, self.heads, self.points).softmax(-1)
-        norm = torch.tensor([cols, rows], dtype=query.dtype, device=query.device)
-        locations = reference[:, :, None, None, :] + offsets / norm
+        locations = reference[:, :, None, None, :] + offsets / self.offset_norm
         return locations, weights
 
-    def forward(self, query: torch.Tensor, value: torch.Tensor, reference: torch.Tensor, rows: int, cols: int):
+    def forward(self, query: torch.Tensor, value: torch.Tensor, reference: torch.Tensor):
         """query (Q, B, C), value (B, rows*cols, C), reference (B, Q, 2) in [0, 1] -> (Q, B, C)."""
+        rows, cols = self.rows, self.cols
         identity = query
         q = query.transpose(0, 1)  # (B, Q, C)
         b, length, c = value.shape
         v = self.value_proj(value).view(b, length, self.heads, c // self.heads)
         v = v.permute(0, 2, 3, 1).reshape(b, self.heads, c // self.heads, rows, cols)
-        locations, weights = self.sampling(q, reference, rows, cols)
+        locations, weights = self.sampling(q, reference)
         out = self.output_proj(sampling.deform_attention_core(v, locations, weights))  # (B, Q, C)
         return self.dropout(out).transpose(0, 1) + identity

@@ -30,6 +30,7 @@ class SampleTable(Sequence):
     def __init__(self, dataset: Any, split: str | None, num_history: int = 2, require_future: bool = False, wrap_yaw: bool = True):
         self.frames: list[Any] = []
         self.index: list[tuple[int, ...]] = []
+        self.next_index: list[int] = []
         self.wrap_yaw = wrap_yaw
         scenes = dataset.split(split) if split else dataset.scene_ids
         for scene_id in scenes:
@@ -42,6 +43,9 @@ class SampleTable(Sequence):
                     continue
                 picks = dataset.history_indices(scene_id, i, num_history)
                 self.index.append(tuple(base + j for j, _ in picks))
+                # the frame one history step later (future supervision); itself at the scene end
+                step = dataset.history_step
+                self.next_index.append(base + i + step if i + step < n else base + i)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -64,4 +68,7 @@ class SampleTable(Sequence):
             "agent_boxes": cur.agent_boxes,
             "agent_valid": cur.agent_valid,
             "agent_class": cur.agent_class,
+            "next_images": self.frames[self.next_index[i]].images,
+            "next_ego_to_global": self.frames[self.next_index[i]].ego_to_global,
+            "next_valid": np.bool_(self.next_index[i] != self.index[i][0]),
         }

@@ -101,7 +101,7 @@ class ResWorldHead(nn.Module):
         self.latent_decoder = Decoder(hc.latent_layers, e, hc.num_heads, hc.ffn_dims)
         self.way_decoder = Decoder(hc.way_layers, e, hc.num_heads, hc.ffn_dims)
         self.res_latent_decoder = Decoder(hc.res_layers, e, hc.num_heads, hc.ffn_dims)
-        self.col_attn = DeformableAttention(e, hc.num_heads, hc.num_points)
+        self.col_attn = DeformableAttention(e, hc.num_heads, hc.num_points, rows, cols)
         self.action_mln = MLN(e, 2 * hc.fut_steps)
         self.positional_encoding = LearnedPositionalEncoding(e // 2, rows, cols)
         if cfg.flags.ego_status:
@@ -187,7 +187,7 @@ class ResWorldHead(nn.Module):
         if cfg.flags.use_fgtr:
             waypoints = prior.cumsum(dim=2).reshape(b, self.num_queries, 2)
             reference = self.reference_points(waypoints)
-            refined = self.col_attn(queries, future, reference, rows, cols)
+            refined = self.col_attn(queries, future, reference)
             final = self.ego_fut_decoder(refined).transpose(0, 1).reshape(b, hc.num_modes, hc.fut_steps, 2)
         else:
             final = prior

@@ -157,7 +157,8 @@ def camera_vector(
     bda (BEV augmentation) is the identity here.
     """
     k = intrinsics
-    bda = torch.tensor([1.0, 0.0, 0.0, 1.0, 1.0], dtype=k.dtype, device=k.device).expand(*k.shape[:-2], 5)
+    one, zero = torch.ones_like(k[..., 0, 0:1]), torch.zeros_like(k[..., 0, 0:1])
+    bda = torch.cat([one, zero, zero, one, one], dim=-1)  # 00, 01, 10, 11, 22 of the identity
     parts = [
         k[..., 0, 0:1], k[..., 1, 1:2], k[..., 0, 2:3], k[..., 1, 2:3],
         post_rot[..., 0, 0:2], post_tran[..., 0:1], post_rot[..., 1, 0:2], post_tran[..., 1:2],

@@ -77,6 +77,7 @@ def resworld_loss(
     depth_probs: torch.Tensor | None = None,  # (B, N, D, Hf, Wf) current frame
     depth_maps: torch.Tensor | None = None,  # (B, N, H, W)
     next_bev: torch.Tensor | None = None,  # (B, E, Hb, Wb), future supervision
+    next_valid: torch.Tensor | None = None,  # (B,) bool: a next frame exists
 ) -> Losses:
     lc = cfg.loss
     plan = lc.plan_weight * planning_l1(outputs.final_trajectory, gt_future, command, valid)
@@ -87,5 +88,7 @@ def resworld_loss(
         depth = lc.depth_weight * depth_bce(depth_probs, depth_targets(depth_maps, cfg))
     future = zero
     if cfg.flags.future_supervision and next_bev is not None:
-        future = lc.future_weight * (outputs.bev_future - next_bev.detach()).abs().mean()
+        err = (outputs.bev_future - next_bev.detach()).abs().mean(dim=(1, 2, 3))  # (B,)
+        mask = torch.ones_like(err) if next_valid is None else next_valid.to(err.dtype)
+        future = lc.future_weight * (err * mask).sum() / mask.sum().clamp(min=1)
     return Losses(total=plan + prior + depth + future, plan=plan, plan_prior=prior, depth=depth, future=future)

@@ -97,14 +97,14 @@ class EMA:
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
     """Stack per-sample numpy dicts into batch tensors."""
     out: dict[str, torch.Tensor] = {}
-    keys = list(SAMPLE_KEYS) + ["gt_future", "gt_valid"] + (["depth"] if "depth" in samples[0] else [])
-    for key in keys:
+    optional = [k for k in ("depth", "next_images", "next_ego_to_global", "next_valid") if k in samples[0]]
+    for key in list(SAMPLE_KEYS) + ["gt_future", "gt_valid"] + optional:
         arr = np.stack([np.asarray(s[key]) for s in samples])
-        if key == "ego_to_global":
+        if key in ("ego_to_global", "next_ego_to_global"):
             arr = arr.astype(np.float64)
         elif key in ("command",):
             arr = arr.astype(np.int64)
-        elif key == "gt_valid":
+        elif key in ("gt_valid", "next_valid"):
             arr = arr.astype(bool)
         elif arr.dtype != np.uint8:
             arr = arr.astype(np.float32)
@@ -137,10 +137,35 @@ def step_loss(model: ResWorld, batch: dict[str, torch.Tensor], use_depth: bool, 
     warp = frame_to_current if cfg.flags.temporal_mode == "warp" else None
     out = model.head(bev, inputs["can_bus"], inputs["command"], warp)
     depth_maps = batch.get("depth") if use_depth else None
+    next_bev = next_valid = None
+    if cfg.flags.future_supervision:
+        next_bev, next_valid = future_target(model, batch)
     return resworld_loss(
         cfg, out, batch["gt_future"], inputs["command"], batch["gt_valid"],
         depth_probs=depth[:, 0] if depth_maps is not None else None, depth_maps=depth_maps,
+        next_bev=next_bev, next_valid=next_valid,
     )  # fmt: skip
+
+
+@torch.no_grad()
+def future_target(model: ResWorld, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The next frame's BEV embedding in the current ego frame (future supervision ablation).
+
+    The pair [t, t + 0.5 s] goes through the stages like a history: projected into the
+    current ego (project mode) or built in its own and warped (warp mode).
+    """
+    from model.head import warp_bev
+
+    pair = {k: batch[k][:, :1].expand(-1, 2, *batch[k].shape[2:]) for k in ("intrinsics", "cam_to_ego", "post_rot", "post_tran")}
+    images = torch.stack([batch["images"][:, 0], batch["next_images"]], 1)
+    poses = torch.stack([batch["ego_to_global"][:, 0], batch["next_ego_to_global"]], 1)
+    bev, _, frame_to_current = model.encode_frames(
+        images, pair["intrinsics"], pair["cam_to_ego"], pair["post_rot"], pair["post_tran"], poses
+    )
+    target = bev[:, 1]
+    if model.cfg.flags.temporal_mode == "warp":
+        target = warp_bev(model.cfg, target, frame_to_current[:, 1])
+    return target, batch["next_valid"]
 
 
 @dataclass

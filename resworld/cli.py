@@ -17,12 +17,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "model-info": ("model.cli_info", "state_dict entry and parameter counts of a config"),
     "convert-checkpoint": ("model.cli_convert", "convert an authors' .pth checkpoint to safetensors"),
     "train": ("model.cli_train", "train on the synthetic world (optionally generating it first)"),
+    "ablation": ("model.cli_ablation", "train and evaluate the paper's ablation variants side by side"),
     "eval": ("model.cli_eval", "open-loop L2 and collision rate of a checkpoint or exported model"),
     "export": ("export.cli", "export a model to ONNX stage graphs with a manifest"),
     "synth": ("clients.world.cli", "generate a synthetic driving dataset"),
     "serve": ("service.cli", "serve an exported model over HTTP and websocket"),
+    "example-request": ("clients.example", "write a POST /v1/plan body for one synthetic frame"),
     "loadtest": ("clients.loadtest.cli", "perf_analyzer-style load test of a running service"),
     "replay-nuscenes": ("clients.nuscenes.cli", "stream a nuScenes scene to the service and report L2"),
+    "bench": ("bench.cli", "run the benchmark suite and write docs/BENCHMARKS.md"),
 }
 
 

@@ -65,3 +65,19 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
         assert all(np.isfinite(v) and v >= 0 for v in row["l2"].values())
     stationary = [r for r in result["rows"] if r["method"] == "stationary" and r["style"] == "uniad"][0]
     assert stationary["l2"]["3s"] >= stationary["l2"]["1s"]  # distance to a growing future
+
+
+def test_ablation_cli_trains_and_tabulates_variants(small_world, tmp_path):
+    root, _ = small_world
+    subprocess.run(
+        [sys.executable, "-m", "resworld.cli", "ablation", "--data", str(root / "data"), "--out", str(tmp_path),
+         "--steps", "1", "--batch-size", "2", "--variants", "baseline,full+future"],
+        check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    result = json.loads((tmp_path / "ablation.json").read_text())
+    assert [r["variant"] for r in result["rows"]] == ["baseline", "full+future"]
+    for row in result["rows"]:
+        assert np.isfinite(row["final_vad"]["l2_avg"]) and np.isfinite(row["prior_uniad"]["l2_avg"])
+    baseline = result["rows"][0]  # no FGTR: the final trajectory is the prior
+    assert baseline["final_uniad"]["l2_avg"] == baseline["prior_uniad"]["l2_avg"]
+    assert (tmp_path / "full-future" / "ema.safetensors").is_file() and (tmp_path / "ablation.md").is_file()

@@ -79,3 +79,15 @@ def test_resume_gives_the_same_result_as_not_stopping(tmp_path):
     for (k, a), (_, b) in zip(straight.ema.model.state_dict().items(), resumed.ema.model.state_dict().items()):
         assert torch.equal(a, b), k
     assert [r["total"] for r in straight.state.history] == [r["total"] for r in resumed.state.history]
+
+
+def test_future_supervision_adds_a_bev_loss(tmp_path):
+    cfg = small_cfg().replace(flags__future_supervision=True)
+    samples = small_samples(2)
+    for s in samples:
+        s["next_images"] = s["images"][0]
+        s["next_ego_to_global"] = s["ego_to_global"][0]
+        s["next_valid"] = np.bool_(True)
+    trainer = Trainer(cfg, TrainConfig(steps=1, batch_size=2, warmup_steps=0), samples, tmp_path)
+    trainer.run(progress=False)
+    assert trainer.state.history[0]["future"] > 0
