@@ -184,12 +184,16 @@ class ResWorldHead(nn.Module):
             future = gated
 
         # (8) W = DeformAttention(W, B_future, T_prior); (9) T_final = MLP(W)
-        if cfg.flags.use_fgtr:
+        if cfg.flags.use_fgtr or cfg.flags.use_tr_world:
             waypoints = prior.cumsum(dim=2).reshape(b, self.num_queries, 2)
+            if not cfg.flags.use_fgtr:
+                # ablation "+TR-World" alone: B_future is still read, but around the ego
+                # instead of the prior waypoints (no trajectory guidance)
+                waypoints = torch.zeros_like(waypoints)
             reference = self.reference_points(waypoints)
             refined = self.col_attn(queries, future, reference)
             final = self.ego_fut_decoder(refined).transpose(0, 1).reshape(b, hc.num_modes, hc.fut_steps, 2)
-        else:
+        else:  # baseline (SSR-like): the prior is the plan
             final = prior
 
         bev_future = future.transpose(1, 2).reshape(b, e, rows, cols)

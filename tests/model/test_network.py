@@ -100,6 +100,16 @@ def test_ablation_switches_change_the_graph():
         out_full = full(**x)
     assert torch.equal(out_full.prior_trajectory, out.prior_trajectory)  # same prior branch
     assert not torch.equal(out_full.final_trajectory, out.final_trajectory)
+    torch.manual_seed(0)
+    world_only = ResWorld(cfg.replace(flags__use_fgtr=False)).eval()  # "+TR-World": B_future read unguided
+    world_only.load_state_dict(model.state_dict())
+    seen = {}
+    original = world_only.pts_bbox_head.reference_points
+    world_only.pts_bbox_head.reference_points = lambda w: (seen.update(wp=w), original(w))[1]
+    with torch.no_grad():
+        out_world = world_only(**x)
+    assert torch.equal(seen["wp"], torch.zeros_like(seen["wp"]))  # around the ego, not the prior
+    assert not torch.equal(out_world.final_trajectory, out_world.prior_trajectory)
 
 
 def test_frame_order_matters():
