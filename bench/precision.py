@@ -1,0 +1,378 @@
+"""Section 6: fp32 vs int8 (static QDQ), fp16 and bf16: latency and what accuracy it costs.
+
+* **Data**: a small synthetic dataset at the model's input size
+  (``clients.world.write_dataset``, cached); its ``train`` scenes calibrate, its
+  ``val`` scenes are held out for accuracy.
+* **int8**: ``onnxruntime.quantization.quantize_static``, QDQ format, per-channel
+  int8 weights, uint8 activations, MinMax ranges from the calibration frames'
+  real stage inputs (recorded while the fp32 graphs plan the training samples).
+  Only Conv/MatMul/Gemm are quantised; two variants: image + bev stages (head kept
+  fp32: it holds the attention and the deformable sampling, and little compute) and
+  all three graphs.
+* **fp16**: ``onnxruntime.transformers.float16`` conversion with float32 I/O, on
+  the CPU execution provider; **bf16**: PyTorch CPU autocast (oneDNN, AVX-512 BF16 /
+  AMX), only where the CPU reports those flags. What the CPU or runtime does not
+  support is said in the table, not skipped silently.
+* **Accuracy**: per variant, the max difference of the cumulative waypoints (all
+  command modes, metres) against onnxruntime fp32 on the held-out samples, and the
+  change of the open-loop metrics (``model.evaluate``: L2 and collision rate).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from export.manifest import GRAPH_NAMES
+from export.pipeline import plan_offline
+
+from bench.machine import cpu_flags
+from bench.models import RunGraph, ort_runtime, torch_runner
+from bench.report import fmt, fmt_ms, fmt_x
+from bench.timing import measure, ratio
+from bench.workload import stateful_step
+
+QUANT_OPS = ("Conv", "MatMul", "Gemm")
+INT8_VARIANTS = {"int8 (image + bev)": ("image_stage", "bev_stage"), "int8 (all graphs)": GRAPH_NAMES}
+HEADLINE_INT8 = "int8 (image + bev)"
+SLOW_FACTOR = 3.0  # a variant this much slower than fp32 on one image-stage call is not measured further
+
+
+# --------------------------------------------------------------------------- data
+
+
+def ensure_dataset(cache_dir: Path, height: int, width: int, scenes: int, frames: int, seed: int, log) -> Path:
+    """A cached synthetic dataset (half train for calibration, half val held out)."""
+    from clients.world import RenderConfig, write_dataset
+
+    root = Path(cache_dir) / f"synth-{height}x{width}-s{scenes}-f{frames}-seed{seed}"
+    if (root / "index.json").is_file():
+        return root
+    log(f"precision: writing a synthetic dataset ({scenes} scenes x {frames} frames at {height}x{width}) to {root}")
+    tmp = root.with_name(root.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_dataset(tmp, scenes, seed, frames_per_scene=frames, render=RenderConfig(height=height, width=width),
+                  val_fraction=0.5, write_depth=False)
+    tmp.rename(root)
+    return root
+
+
+def _batch(sample: dict[str, Any]) -> dict[str, np.ndarray]:
+    from model.evaluate import INPUT_KEYS
+
+    return {k: np.asarray(sample[k])[None] for k in INPUT_KEYS}
+
+
+def record_feeds(run: RunGraph, config: dict[str, Any], samples: list[dict[str, Any]]) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Every graph's real inputs while ``run`` plans ``samples``, split into batch-1 feeds."""
+    recorded: dict[str, list[dict[str, np.ndarray]]] = {g: [] for g in GRAPH_NAMES}
+
+    def recording(graph: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+        batch = int(next(iter(feeds.values())).shape[0])
+        for i in range(batch):  # batch 1 keeps the calibrator's intermediate outputs small
+            recorded[graph].append({k: np.ascontiguousarray(v[i : i + 1]) for k, v in feeds.items()})
+        return run(graph, **feeds)
+
+    for sample in samples:
+        plan_offline(recording, config, **_batch(sample))
+    return recorded
+
+
+# --------------------------------------------------------------------------- quantisation
+
+
+class _Reader:
+    """``CalibrationDataReader`` over recorded feeds."""
+
+    def __init__(self, feeds: list[dict[str, np.ndarray]]):
+        self.feeds = feeds
+        self._it = iter(feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._it, None)
+
+    def __len__(self) -> int:
+        return len(self.feeds)
+
+
+def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
+    """Static QDQ quantisation of one graph (the exporter already folded BatchNorm into the convs,
+    so ``quant_pre_process`` adds nothing here but a 60 % higher peak memory on official)."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Reader(_Reader, CalibrationDataReader):
+        pass
+
+    root = logging.getLogger()
+    quiet = _DropMessages("pre-processing before quantization")  # the quantiser's advice, answered above
+    root.addFilter(quiet)
+    try:
+        quantize_static(
+            str(src), str(dst), Reader(feeds),
+            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(QUANT_OPS), per_channel=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+        )
+    finally:
+        root.removeFilter(quiet)
+
+
+class _DropMessages(logging.Filter):
+    def __init__(self, text: str):
+        super().__init__()
+        self.text = text
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self.text not in record.getMessage()
+
+
+def quantize_in_subprocess(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
+    """:func:`quantize_graph` in a child process: calibrating official peaks at several GB, and
+    all of it is returned to the system when the child exits."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "feeds.npz"
+        np.savez(path, **{f"{i}:{name}": value for i, f in enumerate(feeds) for name, value in f.items()})
+        subprocess.run([sys.executable, "-m", "bench.precision", "quantize", str(src), str(dst), str(path)], check=True)
+
+
+def _load_feeds(path: Path) -> list[dict[str, np.ndarray]]:
+    feeds: dict[int, dict[str, np.ndarray]] = {}
+    with np.load(path) as z:
+        for key in z.files:
+            i, name = key.split(":", 1)
+            feeds.setdefault(int(i), {})[name] = z[key]
+    return [feeds[i] for i in sorted(feeds)]
+
+
+def ensure_int8(ctx, bm, recorded: dict[str, list[dict[str, np.ndarray]]], calib_id: str) -> Path:
+    """The quantised graphs of ``bm`` (all three; variants pick which to use), cached."""
+    import onnxruntime as ort
+
+    out = Path(ctx.options.cache_dir) / f"{bm.name}-int8"
+    stamp = {"model_hash": bm.manifest.model_hash, "calibration": calib_id, "onnxruntime": ort.__version__,
+             "ops": list(QUANT_OPS), "format": "QDQ per-channel s8 weights u8 activations MinMax", "pre_process": False}
+    stamp_path = out / "quantization.json"
+    if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp and all((out / f"{g}.onnx").is_file() for g in GRAPH_NAMES):
+        return out
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    for graph in GRAPH_NAMES:
+        ctx.log(f"precision: quantising {bm.name} {graph} on {len(recorded[graph])} calibration inputs")
+        quantize_in_subprocess(bm.model_dir / bm.manifest.graphs[graph].file, out / f"{graph}.onnx", recorded[graph])
+    stamp_path.write_text(json.dumps(stamp, indent=2) + "\n")
+    return out
+
+
+def ensure_fp16(ctx, bm) -> Path:
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    out = Path(ctx.options.cache_dir) / f"{bm.name}-fp16"
+    stamp = {"model_hash": bm.manifest.model_hash, "keep_io_types": True}
+    stamp_path = out / "conversion.json"
+    if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    for graph in GRAPH_NAMES:
+        model = onnx.load(str(bm.model_dir / bm.manifest.graphs[graph].file))
+        onnx.save(convert_float_to_float16(model, keep_io_types=True), str(out / f"{graph}.onnx"))
+    stamp_path.write_text(json.dumps(stamp) + "\n")
+    return out
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+def _accuracy(run: RunGraph, config: dict[str, Any], samples) -> tuple[dict[str, Any], np.ndarray]:
+    """Metrics of a planner built on ``run`` and its cumulative waypoints (S, modes, steps, 2)."""
+    from model.evaluate import evaluate
+
+    predictions: list[np.ndarray] = []
+
+    def planner(batch: dict[str, np.ndarray]) -> np.ndarray:
+        final = plan_offline(run, config, **batch)["final_trajectory"]
+        predictions.append(np.cumsum(final.astype(np.float64), axis=-2))
+        return final
+
+    result = evaluate(planner, samples, batch_size=4)
+    waypoints = np.concatenate(predictions) if predictions else np.zeros((0,))
+    rows = {f"{r['style']}": r for r in result["rows"] if r["method"] == "model"}
+    return {"samples": result["samples"], "rows": rows}, waypoints
+
+
+def _metric_summary(acc: dict[str, Any], ref: dict[str, Any] | None) -> dict[str, Any]:
+    out = {}
+    for style, row in acc["rows"].items():
+        l2, cr = row["l2"]["avg"], row["collision"]["avg"]
+        entry = {"l2_avg_m": l2, "collision_avg_pct": cr}
+        if ref is not None and style in ref["rows"]:
+            entry["l2_change_m"] = l2 - ref["rows"][style]["l2"]["avg"]
+            entry["collision_change_pct"] = cr - ref["rows"][style]["collision"]["avg"]
+        out[style] = entry
+    return out
+
+
+# --------------------------------------------------------------------------- the section
+
+
+def _precision_for(ctx, config: str) -> dict[str, Any]:
+    import torch
+
+    from clients.world import SynthDataset
+    from model.data import SampleTable
+
+    bm = ctx.model(config)
+    m = bm.manifest
+    k = int(m.num_frames) - 1
+    # sizes: official frames cost seconds each, so it gets the smoke-sized data set even in a full run
+    small = ctx.smoke or config == "official"
+    scenes, frames = (2, 10) if small else (6, 16)
+    n_calib = 4 if small else 8
+    n_eval = 2 if config == "official" else 4 if ctx.smoke else None  # None: every held-out sample
+    root = ensure_dataset(ctx.options.cache_dir, m.image_height, m.image_width, scenes, frames, 11, ctx.log)
+    dataset = SynthDataset(root)
+    calib = SampleTable(dataset, "train", k)
+    held_out = SampleTable(dataset, "val", k, require_future=True)
+    calib_samples = [calib[i] for i in np.linspace(0, len(calib) - 1, min(n_calib, len(calib))).astype(int)]
+    eval_samples = [held_out[i] for i in range(len(held_out))][:n_eval]
+
+    fp32 = ctx.runtime(bm.name)
+    config_dict = bm.cfg.to_dict()
+    ctx.log(f"precision ({bm.name}): recording calibration inputs from {len(calib_samples)} samples")
+    recorded = record_feeds(fp32.run, config_dict, calib_samples)
+    int8_dir = ensure_int8(ctx, bm, recorded, f"{root.name}:train:{len(calib_samples)}")
+    fp32_files = {g: bm.model_dir / m.graphs[g].file for g in GRAPH_NAMES}
+
+    variants: dict[str, Callable[[], RunGraph]] = {"onnxruntime fp32": lambda: fp32.run}
+    for label, graphs in INT8_VARIANTS.items():
+        files = {g: (int8_dir / f"{g}.onnx" if g in graphs else fp32_files[g]) for g in GRAPH_NAMES}
+        variants[label] = lambda files=files: ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), files).run
+    variants["onnxruntime fp16"] = lambda: ort_runtime(
+        bm.model_dir, ctx.threads, "all", ctx.ort_config(), {g: ensure_fp16(ctx, bm) / f"{g}.onnx" for g in GRAPH_NAMES}).run
+    variants["PyTorch fp32"] = lambda: torch_runner(bm)
+    flags = cpu_flags()
+    bf16_ok = bool({"avx512_bf16", "amx_bf16"} & flags)
+    variants["PyTorch bf16 (autocast)"] = (lambda: torch_runner(bm, torch.bfloat16)) if bf16_ok else None
+
+    work = ctx.workload(bm.name)
+    image_feeds = work.image_feeds(0)
+    rows, ref_acc, ref_wp, base = [], None, None, None
+    for label, make in variants.items():
+        row: dict[str, Any] = {"variant": label}
+        if make is None:
+            row["unsupported"] = "the CPU reports neither avx512_bf16 nor amx_bf16"
+            rows.append(row)
+            continue
+        try:
+            run = make()
+            ctx.log(f"precision ({bm.name}): {label}")
+            probe = measure(lambda: run("image_stage", **image_feeds), 1, warmup=1)
+            if base is not None and probe.median_ms > SLOW_FACTOR * base[1]:
+                # no fast kernels for it here: one call says so, the full measurement would take many minutes
+                row.update({"image_stage": probe.to_dict(), "image_stage_speedup": ratio(base[1], probe.median_ms),
+                            "skipped": f"image stage {probe.median_ms / base[1]:.1f}x slower than fp32 (one call); "
+                                       "not a candidate, per-frame and accuracy not measured"})
+                rows.append(row)
+                continue
+            image = ctx.measure(lambda: run("image_stage", **image_feeds))
+            per_frame = ctx.measure(lambda: stateful_step(run, work))
+            acc, waypoints = _accuracy(run, config_dict, eval_samples)
+        except Exception as exc:  # an unsupported precision is a result, not a crash
+            row["unsupported"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"
+            rows.append(row)
+            continue
+        finally:
+            run = None  # the variant's sessions (hundreds of MB on official) go before the next one loads
+            gc.collect()
+        if ref_acc is None:
+            ref_acc, ref_wp, base = acc, waypoints, (per_frame.median_ms, image.median_ms)
+        row.update({
+            "per_frame": per_frame.to_dict(),
+            "image_stage": image.to_dict(),
+            "per_frame_speedup": ratio(base[0], per_frame.median_ms),
+            "image_stage_speedup": ratio(base[1], image.median_ms),
+            "max_waypoint_diff_m": float(np.abs(waypoints - ref_wp).max()) if waypoints.shape == ref_wp.shape and waypoints.size else None,
+            "metrics": _metric_summary(acc, ref_acc),
+            "samples": acc["samples"],
+        })
+        rows.append(row)
+    return {
+        "model": bm.name,
+        "dataset": str(root),
+        "calibration_samples": len(calib_samples),
+        "held_out_samples": len(eval_samples),
+        "weights": bm.weights_source,
+        "rows": rows,
+        "cpu": {f: f in flags for f in ("avx512_vnni", "amx_int8", "avx512_bf16", "amx_bf16", "avx512_fp16")},
+    }
+
+
+def run_precision(ctx) -> dict[str, Any]:
+    configs = {c: _precision_for(ctx, c) for c in ctx.configs()}
+    head_cfg = "official" if "official" in configs else "tiny"
+    int8 = next((r for r in configs[head_cfg]["rows"] if r["variant"] == HEADLINE_INT8), {})
+    accuracy = None
+    if int8.get("max_waypoint_diff_m") is not None:
+        accuracy = f"max waypoint diff {int8['max_waypoint_diff_m']:.3f} m vs fp32 on {configs[head_cfg]['held_out_samples']} held-out samples"
+    headline = {"config": head_cfg, "variant": HEADLINE_INT8, "int8_speedup": int8.get("per_frame_speedup"),
+                "int8_image_stage_speedup": int8.get("image_stage_speedup"), "accuracy": accuracy}
+    return {"configs": configs, "headline": headline, "threads": ctx.threads}
+
+
+def markdown_precision(result: dict[str, Any]) -> list[str]:
+    lines = [
+        "Speedups vs onnxruntime fp32 on the same inputs (per frame = the stateful service path). Accuracy on held-out "
+        "synthetic samples: max |waypoint - fp32 waypoint| over all command modes (m), and the open-loop metrics "
+        "(VAD-style average L2 in m, collision rate in %) with their change vs fp32.",
+        "",
+    ]
+    for config, c in result["configs"].items():
+        cpu = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in c["cpu"].items())
+        lines += [f"**{config}** (`{c['model']}`, {c['weights']}; {c['calibration_samples']} calibration samples, "
+                  f"{c['held_out_samples']} held out; CPU: {cpu})", "",
+                  "| variant | per frame ms | speedup | image stage ms | speedup | max waypoint diff m | L2 avg m (change) | collision % (change) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in c["rows"]:
+            if "unsupported" in r:
+                lines.append(f"| {r['variant']} | not run: {r['unsupported']} | | | | | | |")
+                continue
+            if "skipped" in r:
+                lines.append(f"| {r['variant']} | - | | {fmt_ms(r['image_stage'])} | {fmt_x(r['image_stage_speedup'])} "
+                             f"| {r['skipped']} | | |")
+                continue
+            vad = r["metrics"].get("vad") or next(iter(r["metrics"].values()), {})
+            l2 = f"{fmt(vad.get('l2_avg_m'), '.3f')} ({fmt(vad.get('l2_change_m'), '+.3f')})"
+            cr = f"{fmt(vad.get('collision_avg_pct'), '.2f')} ({fmt(vad.get('collision_change_pct'), '+.2f')})"
+            lines.append(
+                f"| {r['variant']} | {fmt_ms(r['per_frame'])} | **{fmt_x(r['per_frame_speedup'])}** | {fmt_ms(r['image_stage'])} "
+                f"| {fmt_x(r['image_stage_speedup'])} | {fmt(r['max_waypoint_diff_m'], '.4f')} | {l2} | {cr} |"
+            )
+        lines.append("")
+    weights = {c["weights"] for c in result["configs"].values()}
+    if any(w.startswith("random-init") for w in weights):
+        lines.append("A random-init model's metrics say nothing about driving; with random weights only the waypoint "
+                     "difference is a meaningful accuracy cost. Pass `--tiny-checkpoint` (or ship `weights/tiny.safetensors`) "
+                     "for the metric change of a trained model.")
+    return lines
+
+
+def main(argv: list[str]) -> int:
+    """``python -m bench.precision quantize SRC DST FEEDS.npz`` (used by :func:`quantize_in_subprocess`)."""
+    if len(argv) != 4 or argv[0] != "quantize":
+        print("usage: python -m bench.precision quantize SRC DST FEEDS.npz", file=sys.stderr)
+        return 2
+    quantize_graph(Path(argv[1]), Path(argv[2]), _load_feeds(Path(argv[3])))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

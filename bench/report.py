@@ -1,0 +1,163 @@
+"""The headline ratios against DESIGN section 4, and the Markdown document.
+
+``ratios_and_targets`` reads the section results; ``markdown`` renders the whole
+run: the command, the machine, the targets table with pass/fail, then one part
+per section (each section module renders its own tables).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# ratio key -> (comparison, threshold, what DESIGN section 4 asks)
+TARGETS: dict[str, tuple[str, float, str]] = {
+    "ort_vs_torch_tiny": (">=", 2.5, "onnxruntime per frame >= 2.5x PyTorch eager (tiny)"),
+    "ort_vs_torch_official": (">=", 2.5, "onnxruntime per frame >= 2.5x PyTorch eager (official)"),
+    "stateful_vs_stateless_warp": (">=", 2.5, "stateful per frame >= 2.5x recomputing k + 1 frames (warp)"),
+    "stateful_vs_stateless_project": (">=", 1.8, "stateful per frame >= 1.8x recomputing k + 1 frames (project)"),
+    "service_overhead_pct": ("<=", 5.0, "service overhead <= 5 % of model time, concurrency 1, binary encoding"),
+    "image_stage_pct_of_peak": (">=", 70.0, "image stage (official) >= 70 % of measured fp32 matmul peak"),
+    "int8_speedup": (">=", 2.0, "int8 >= 2x fp32, accuracy cost stated"),
+}
+RATIO_KEYS = tuple(TARGETS)
+
+
+def _get(d: Any, *path: Any) -> Any:
+    for key in path:
+        if isinstance(d, dict):
+            d = d.get(key)
+        else:
+            return None
+    return d
+
+
+def ratios_and_targets(results: dict[str, Any], smoke: bool) -> tuple[dict[str, float | None], dict[str, Any]]:
+    """The seven headline numbers (None where their section did not run) and their verdicts."""
+    values: dict[str, tuple[float | None, str | None]] = {}
+    values["ort_vs_torch_tiny"] = (_get(results, "stages", "configs", "tiny", "per_frame", "speedup"), "tiny")
+    values["ort_vs_torch_official"] = (_get(results, "stages", "configs", "official", "per_frame", "speedup"), "official")
+    values["stateful_vs_stateless_warp"] = (_get(results, "stateful", "headline", "warp"), "tiny")
+    values["stateful_vs_stateless_project"] = (_get(results, "stateful", "headline", "project"), "tiny")
+    values["service_overhead_pct"] = (_get(results, "overhead", "headline", "overhead_pct"), "tiny")
+    roof = _get(results, "roofline", "headline") or {}
+    values["image_stage_pct_of_peak"] = (roof.get("image_stage_pct_of_peak"), roof.get("config"))
+    prec = _get(results, "precision", "headline") or {}
+    values["int8_speedup"] = (prec.get("int8_speedup"), prec.get("config"))
+
+    ratios: dict[str, float | None] = {}
+    targets: dict[str, Any] = {}
+    for key, (op, threshold, text) in TARGETS.items():
+        value, config = values[key]
+        ratios[key] = None if value is None else float(value)
+        verdict = None if value is None else (value >= threshold if op == ">=" else value <= threshold)
+        note = None
+        if key == "image_stage_pct_of_peak" and config not in (None, "official"):
+            note = f"measured on {config}; the target is for official"
+        if key == "int8_speedup" and prec.get("accuracy"):
+            note = prec["accuracy"]
+        if smoke and value is not None:
+            note = (note + "; " if note else "") + "smoke run: one repetition, not a measurement"
+        targets[key] = {"target": f"{op} {threshold:g}", "value": ratios[key], "pass": verdict, "config": config, "what": text, "note": note}
+    return ratios, targets
+
+
+# --------------------------------------------------------------------------- formatting
+
+
+def fmt(x: Any, spec: str = ".2f", none: str = "-") -> str:
+    if x is None:
+        return none
+    try:
+        return format(x, spec)
+    except (TypeError, ValueError):
+        return str(x)
+
+
+def fmt_ms(timing: dict[str, Any] | None) -> str:
+    return "-" if not timing else fmt(timing.get("median_ms"), ".2f")
+
+
+def fmt_x(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}x"
+
+
+def fmt_bytes(n: float | None) -> str:
+    if n is None:
+        return "-"
+    for unit, size in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if abs(n) >= size:
+            return f"{n / size:.2f} {unit}"
+    return f"{n:.0f} B"
+
+
+def _verdict(t: dict[str, Any]) -> str:
+    if t["pass"] is None:
+        return "not measured"
+    return "**pass**" if t["pass"] else "**fail**"
+
+
+def _machine_lines(m: dict[str, Any]) -> list[str]:
+    isa = m.get("isa") or {}
+    have = [k for k, v in isa.items() if v]
+    lacking = [k for k, v in isa.items() if not v]
+    v = m.get("versions") or {}
+    lines = [
+        "| | |",
+        "|---|---|",
+        f"| CPU | {m.get('cpu_model')} ({fmt(m.get('cpu_mhz'), '.0f')} MHz{', virtual machine' if m.get('hypervisor') else ''}) |",
+        f"| cores | {m.get('physical_cores')} physical, {m.get('logical_cpus')} logical, {m.get('usable_cpus')} usable |",
+        f"| threads used | {m.get('threads_used')} (PyTorch = onnxruntime intra-op = server) |",
+        f"| ISA | {', '.join(have) or '-'}{'; lacking ' + ', '.join(lacking) if lacking else ''} |",
+        f"| memory | {fmt_bytes(m.get('memory_bytes'))} |",
+        f"| load average at start | {m.get('load_average_at_start')} (niceness {m.get('niceness')}) |",
+        f"| versions | onnxruntime {v.get('onnxruntime')}, torch {v.get('torch')}, onnx {v.get('onnx')}, numpy {v.get('numpy')}, python {v.get('python')} |",
+        f"| platform | {m.get('platform')} |",
+    ]
+    load = m.get("load_average_at_start")
+    cores = m.get("usable_cpus") or 1
+    if load and load[0] > 0.5 * cores:
+        lines += ["", f"**The machine was busy when this run started** (1-min load {load[0]} on {cores} CPUs): "
+                      "other processes shared the cores, so absolute times are inflated and noisy, and thread "
+                      "scaling (especially PyTorch's OpenMP) suffers most. Compare ratios, not milliseconds."]
+    return lines
+
+
+def markdown(doc: dict[str, Any], command: str) -> str:
+    from bench.suite import SECTIONS
+
+    lines = ["# Benchmarks", "", f"Generated by `{command}` on {doc['generated_at']} in {doc['duration_s']:.0f} s. "
+             "Regenerate the full run with `make bench`; every number below is also in the JSON "
+             f"(`{doc.get('json_path') or 'see --json'}`).", ""]
+    if not doc.get("complete", True):
+        lines += ["> **Incomplete**: the run is still going or was stopped; only the sections below finished.", ""]
+    if doc["smoke"]:
+        lines += ["> **Smoke run** (`--smoke`): tiny sizes, one repetition, official config skipped. It tests the "
+                  "benchmark code; its numbers are not measurements.", ""]
+    lines += ["## Machine", ""] + _machine_lines(doc["machine"]) + [""]
+    o = doc.get("options") or {}
+    if o:
+        entries = ", ".join(f"`{k}={v}`" for k, v in (o.get("ort_config") or {}).items()) or "none (the service's defaults)"
+        lines += [f"Run options: {o.get('repeats')} timed repetitions after {o.get('warmup')} warm-up calls (a measurement "
+                  f"stops after {o.get('budget_s')} s with at least 3), extra onnxruntime session entries: {entries}.", ""]
+    lines += ["## Targets (DESIGN section 4)", "", "| ratio | measured | target | result | on | note |", "|---|---|---|---|---|---|"]
+    for key, t in doc["targets"].items():
+        value = fmt(t["value"], ".2f")
+        lines.append(f"| `{key}` | {value} | {t['target']} | {_verdict(t)} | {t['config'] or '-'} | {t['note'] or ''} |")
+    lines.append("")
+    models = doc.get("models") or {}
+    if models:
+        lines += ["Models: " + "; ".join(
+            f"`{n}` ({m['config']}, {m['temporal_mode']}, {m['parameters'] / 1e6:.2f} M parameters, {m['weights_source']})"
+            for n, m in models.items()), ""]
+    for name, result in doc["sections"].items():
+        module_name, title = SECTIONS[name]
+        module = importlib.import_module(module_name)
+        lines += [f"## {title}", ""]
+        lines += getattr(module, f"markdown_{name}")(result)
+        lines.append("")
+    if doc["errors"]:
+        lines += ["## Sections that failed", ""]
+        lines += [f"- `{name}`: {err}" for name, err in doc["errors"].items()]
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
