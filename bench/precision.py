@@ -6,9 +6,11 @@
 * **int8**: ``onnxruntime.quantization.quantize_static``, QDQ format, per-channel
   int8 weights, uint8 activations, MinMax ranges from the calibration frames'
   real stage inputs (recorded while the fp32 graphs plan the training samples).
-  Only Conv/MatMul/Gemm are quantised; two variants: image + bev stages (head kept
-  fp32: it holds the attention and the deformable sampling, and little compute) and
-  all three graphs.
+  Only convolutions are quantised: the bev stage's MatMuls project BEV points into
+  the cameras (metres and pixels), and at int8 they move the trained tiny model's
+  waypoints by up to 1.6 m (Conv only: 0.2 m); the head's attention MatMuls add
+  0.3 m more. Two variants: image + bev stages (head fp32: the attention and the
+  deformable sampling, little compute) and all three graphs.
 * **fp16**: ``onnxruntime.transformers.float16`` conversion with float32 I/O, on
   the CPU execution provider; **bf16**: PyTorch CPU autocast (oneDNN, AVX-512 BF16 /
   AMX), only where the CPU reports those flags. What the CPU or runtime does not
@@ -42,7 +44,7 @@ from bench.report import fmt, fmt_ms, fmt_x
 from bench.timing import measure, ratio
 from bench.workload import stateful_step
 
-QUANT_OPS = ("Conv", "MatMul", "Gemm")
+QUANT_OPS = ("Conv",)  # see the module docstring: geometry and attention MatMuls stay fp32
 INT8_VARIANTS = {"int8 (image + bev)": ("image_stage", "bev_stage"), "int8 (all graphs)": GRAPH_NAMES}
 HEADLINE_INT8 = "int8 (image + bev)"
 SLOW_FACTOR = 3.0  # a variant this much slower than fp32 on one image-stage call is not measured further
@@ -158,18 +160,41 @@ def ensure_int8(ctx, bm, recorded: dict[str, list[dict[str, np.ndarray]]], calib
     import onnxruntime as ort
 
     out = Path(ctx.options.cache_dir) / f"{bm.name}-int8"
-    stamp = {"model_hash": bm.manifest.model_hash, "calibration": calib_id, "onnxruntime": ort.__version__,
-             "ops": list(QUANT_OPS), "format": "QDQ per-channel s8 weights u8 activations MinMax", "pre_process": False}
-    stamp_path = out / "quantization.json"
-    if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp and all((out / f"{g}.onnx").is_file() for g in GRAPH_NAMES):
+    stamp = _int8_stamp(bm, calib_id, ort.__version__)
+    if _int8_cached(out, stamp):
         return out
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     for graph in GRAPH_NAMES:
         ctx.log(f"precision: quantising {bm.name} {graph} on {len(recorded[graph])} calibration inputs")
         quantize_in_subprocess(bm.model_dir / bm.manifest.graphs[graph].file, out / f"{graph}.onnx", recorded[graph])
-    stamp_path.write_text(json.dumps(stamp, indent=2) + "\n")
+    (out / "quantization.json").write_text(json.dumps(stamp, indent=2) + "\n")
     return out
+
+
+def _int8_stamp(bm, calib_id: str, ort_version: str) -> dict[str, Any]:
+    return {"model_hash": bm.manifest.model_hash, "calibration": calib_id, "onnxruntime": ort_version,
+            "ops": list(QUANT_OPS), "format": "QDQ per-channel s8 weights u8 activations MinMax", "pre_process": False}
+
+
+def _int8_cached(out: Path, stamp: dict[str, Any]) -> bool:
+    path = out / "quantization.json"
+    return path.is_file() and json.loads(path.read_text()) == stamp and all((out / f"{g}.onnx").is_file() for g in GRAPH_NAMES)
+
+
+def _int8_for(ctx, bm, fp32_files: dict[str, Path], config: dict[str, Any], samples, calib_id: str) -> Path:
+    """The cached int8 graphs, or: record the calibration inputs with fp32 sessions (then dropped) and quantise."""
+    import onnxruntime as ort
+
+    out = Path(ctx.options.cache_dir) / f"{bm.name}-int8"
+    if _int8_cached(out, _int8_stamp(bm, calib_id, ort.__version__)):
+        return out
+    ctx.log(f"precision ({bm.name}): recording calibration inputs from {len(samples)} samples")
+    fp32 = ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), fp32_files)
+    recorded = record_feeds(fp32.run, config, samples)
+    del fp32
+    gc.collect()
+    return ensure_int8(ctx, bm, recorded, calib_id)
 
 
 def ensure_fp16(ctx, bm) -> Path:
@@ -192,7 +217,7 @@ def ensure_fp16(ctx, bm) -> Path:
 # --------------------------------------------------------------------------- accuracy
 
 
-def _accuracy(run: RunGraph, config: dict[str, Any], samples) -> tuple[dict[str, Any], np.ndarray]:
+def _accuracy(run: RunGraph, config: dict[str, Any], samples, batch_size: int) -> tuple[dict[str, Any], np.ndarray]:
     """Metrics of a planner built on ``run`` and its cumulative waypoints (S, modes, steps, 2)."""
     from model.evaluate import evaluate
 
@@ -203,7 +228,7 @@ def _accuracy(run: RunGraph, config: dict[str, Any], samples) -> tuple[dict[str,
         predictions.append(np.cumsum(final.astype(np.float64), axis=-2))
         return final
 
-    result = evaluate(planner, samples, batch_size=4)
+    result = evaluate(planner, samples, batch_size=batch_size)
     waypoints = np.concatenate(predictions) if predictions else np.zeros((0,))
     rows = {f"{r['style']}": r for r in result["rows"] if r["method"] == "model"}
     return {"samples": result["samples"], "rows": rows}, waypoints
@@ -245,14 +270,16 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
     calib_samples = [calib[i] for i in np.linspace(0, len(calib) - 1, min(n_calib, len(calib))).astype(int)]
     eval_samples = [held_out[i] for i in range(len(held_out))][:n_eval]
 
-    fp32 = ctx.runtime(bm.name)
-    config_dict = bm.cfg.to_dict()
-    ctx.log(f"precision ({bm.name}): recording calibration inputs from {len(calib_samples)} samples")
-    recorded = record_feeds(fp32.run, config_dict, calib_samples)
-    int8_dir = ensure_int8(ctx, bm, recorded, f"{root.name}:train:{len(calib_samples)}")
+    # one variant's sessions alive at a time: official's hold GBs of arena after a k + 1 frame plan
+    work = ctx.workload(bm.name)
+    ctx.release_runtimes()
     fp32_files = {g: bm.model_dir / m.graphs[g].file for g in GRAPH_NAMES}
+    config_dict = bm.cfg.to_dict()
+    int8_dir = _int8_for(ctx, bm, fp32_files, config_dict, calib_samples, f"{root.name}:train:{len(calib_samples)}")
 
-    variants: dict[str, Callable[[], RunGraph]] = {"onnxruntime fp32": lambda: fp32.run}
+    variants: dict[str, Callable[[], RunGraph]] = {
+        "onnxruntime fp32": lambda: ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), fp32_files).run,
+    }
     for label, graphs in INT8_VARIANTS.items():
         files = {g: (int8_dir / f"{g}.onnx" if g in graphs else fp32_files[g]) for g in GRAPH_NAMES}
         variants[label] = lambda files=files: ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), files).run
@@ -263,8 +290,8 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
     bf16_ok = bool({"avx512_bf16", "amx_bf16"} & flags)
     variants["PyTorch bf16 (autocast)"] = (lambda: torch_runner(bm, torch.bfloat16)) if bf16_ok else None
 
-    work = ctx.workload(bm.name)
     image_feeds = work.image_feeds(0)
+    eval_batch = 1 if config == "official" else 4  # 4 official samples = 72 images in one call
     rows, ref_acc, ref_wp, base = [], None, None, None
     for label, make in variants.items():
         row: dict[str, Any] = {"variant": label}
@@ -285,7 +312,7 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
                 continue
             image = ctx.measure(lambda: run("image_stage", **image_feeds))
             per_frame = ctx.measure(lambda: stateful_step(run, work))
-            acc, waypoints = _accuracy(run, config_dict, eval_samples)
+            acc, waypoints = _accuracy(run, config_dict, eval_samples, eval_batch)
         except Exception as exc:  # an unsupported precision is a result, not a crash
             row["unsupported"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"
             rows.append(row)

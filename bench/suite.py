@@ -151,6 +151,13 @@ class BenchContext:
             )
         return self._runtimes[key]
 
+    def release_runtimes(self) -> None:
+        """Drop every cached onnxruntime session (their arenas keep each graph's peak activations)."""
+        import gc
+
+        self._runtimes.clear()
+        gc.collect()
+
     def ort_config(self, extra: dict[str, str] | None = None) -> dict[str, str]:
         """The run's onnxruntime session entries, then ``extra`` (a variant's own)."""
         return {**dict(self.options.ort_config), **(extra or {})}
