@@ -47,7 +47,8 @@ from bench.workload import stateful_step
 QUANT_OPS = ("Conv",)  # see the module docstring: geometry and attention MatMuls stay fp32
 INT8_VARIANTS = {"int8 (image + bev)": ("image_stage", "bev_stage"), "int8 (all graphs)": GRAPH_NAMES}
 HEADLINE_INT8 = "int8 (image + bev)"
-SLOW_FACTOR = 3.0  # a variant this much slower than fp32 on one image-stage call is not measured further
+SLOW_FACTOR = 3.0  # a probed variant this much slower than fp32 on one image-stage call is not measured further
+PROBED = ("onnxruntime fp16",)  # variants that may lack fast CPU kernels (minutes per official frame)
 
 
 # --------------------------------------------------------------------------- data
@@ -302,8 +303,8 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
         try:
             run = make()
             ctx.log(f"precision ({bm.name}): {label}")
-            probe = measure(lambda: run("image_stage", **image_feeds), 1, warmup=1)
-            if base is not None and probe.median_ms > SLOW_FACTOR * base[1]:
+            probe = measure(lambda: run("image_stage", **image_feeds), 1, warmup=1) if label in PROBED else None
+            if probe is not None and base is not None and probe.median_ms > SLOW_FACTOR * base[1]:
                 # no fast kernels for it here: one call says so, the full measurement would take many minutes
                 row.update({"image_stage": probe.to_dict(), "image_stage_speedup": ratio(base[1], probe.median_ms),
                             "skipped": f"image stage {probe.median_ms / base[1]:.1f}x slower than fp32 (one call); "
@@ -360,6 +361,10 @@ def markdown_precision(result: dict[str, Any]) -> list[str]:
         "Speedups vs onnxruntime fp32 on the same inputs (per frame = the stateful service path). Accuracy on held-out "
         "synthetic samples: max |waypoint - fp32 waypoint| over all command modes (m), and the open-loop metrics "
         "(VAD-style average L2 in m, collision rate in %) with their change vs fp32.",
+        "",
+        "int8 recipe: static QDQ, per-channel int8 weights, uint8 activations, MinMax ranges from the calibration "
+        "frames; convolutions only. The bev stage's MatMuls project BEV points into the cameras (metres, pixels): "
+        "quantised, they moved the trained tiny model's waypoints by up to 1.6 m (convolutions only: 0.2 m).",
         "",
     ]
     for config, c in result["configs"].items():

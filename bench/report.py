@@ -138,8 +138,9 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     o = doc.get("options") or {}
     if o:
         entries = ", ".join(f"`{k}={v}`" for k, v in (o.get("ort_config") or {}).items()) or "none (the service's defaults)"
-        lines += [f"Run options: {o.get('repeats')} timed repetitions after {o.get('warmup')} warm-up calls (a measurement "
-                  f"stops after {o.get('budget_s')} s with at least 3), extra onnxruntime session entries: {entries}.", ""]
+        lines += [f"Run options: timed repetitions per measurement {o.get('repeats')} (a measurement stops after "
+                  f"{o.get('budget_s')} s once it has 3), warm-up calls {o.get('warmup')}, extra onnxruntime session "
+                  f"entries: {entries}.", ""]
     lines += ["## Targets (DESIGN section 4)", "", "| ratio | measured | target | result | on | note |", "|---|---|---|---|---|---|"]
     for key, t in doc["targets"].items():
         value = fmt(t["value"], ".2f")
