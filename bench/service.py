@@ -110,13 +110,11 @@ def _summarise(rows: list[dict[str, float]]) -> dict[str, float]:
 
 # (label, encoding, image format)
 ENCODINGS = (("JSON, base64 JPEG", "json", "jpeg"), ("msgpack, binary JPEG", "msgpack", "jpeg"), ("msgpack, raw pixels", "msgpack", "raw"))
-NO_SPIN = {"session.intra_op.allow_spinning": "0"}
 # label -> (service settings, onnxruntime session entries); the first is the shipped configuration
 SERVER_VARIANTS: dict[str, tuple[dict[str, Any], dict[str, str]]] = {
-    "defaults (max_batch_size 8, max_queue_delay_ms 2)": ({}, {}),
-    "max_queue_delay_ms 0": ({"max_queue_delay_ms": 0}, {}),
-    "onnxruntime allow_spinning 0": ({}, NO_SPIN),
-    "max_queue_delay_ms 0 + allow_spinning 0": ({"max_queue_delay_ms": 0}, NO_SPIN),
+    "defaults (max_queue_delay_ms 0, allow_spinning false)": ({}, {}),
+    "max_queue_delay_ms 2": ({"max_queue_delay_ms": 2}, {}),
+    "allow_spinning true": ({"allow_spinning": True}, {}),
 }
 DEFAULT_SERVER = next(iter(SERVER_VARIANTS))
 
@@ -204,7 +202,7 @@ def markdown_overhead(result: dict[str, Any]) -> list[str]:
 SWEEP_SERVERS: dict[str, tuple[dict[str, Any], dict[str, str]]] = {
     "max_batch_size 1 (batching off)": ({"max_batch_size": 1}, {}),
     "max_batch_size 8 (default)": ({"max_batch_size": 8}, {}),
-    "max_batch_size 8, max_queue_delay_ms 0, allow_spinning 0": ({"max_batch_size": 8, "max_queue_delay_ms": 0}, NO_SPIN),
+    "max_batch_size 8, max_queue_delay_ms 2": ({"max_batch_size": 8, "max_queue_delay_ms": 2}, {}),
 }
 
 

@@ -122,12 +122,12 @@ def markdown_stages(result: dict[str, Any]) -> list[str]:
 
 # name -> (graph optimisation level, threads (None = the run's), session config entries)
 VARIANTS: dict[str, tuple[str, int | None, tuple[tuple[str, str], ...]]] = {
-    "all (service default)": ("all", None, ()),
+    "all (service default: no spinning)": ("all", None, ()),
     "extended": ("extended", None, ()),
     "basic": ("basic", None, ()),
     "disable": ("disable", None, ()),
     "all, 1 thread": ("all", 1, ()),
-    "all, no spinning": ("all", None, (("session.intra_op.allow_spinning", "0"),)),
+    "all, spinning": ("all", None, (("session.intra_op.allow_spinning", "1"),)),
     "all, denormals as zero": ("all", None, (("session.set_denormal_as_zero", "1"),)),
 }
 

@@ -40,6 +40,13 @@ class RuntimeOptions:
         graph_optimization: one of ``GRAPH_OPT_LEVELS``.
         providers: execution providers in priority order.
         verify_hashes: refuse files whose sha256 differs from the manifest.
+        allow_spinning: let idle intra-op threads spin-wait for work. Off by default:
+            the three graphs run one after another, each with its own thread pool, and
+            a pool that spins after its graph finished steals the cores from the next
+            graph (a frame took 2.4x as long with spinning on a quiet 2-core machine;
+            docs/BENCHMARKS.md section 5b).
+        extra_session_config: further onnxruntime session config entries (they win
+            over the fields above).
     """
 
     intra_op_threads: int = 0
@@ -47,6 +54,7 @@ class RuntimeOptions:
     graph_optimization: str = "all"
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     verify_hashes: bool = True
+    allow_spinning: bool = False
     extra_session_config: dict[str, str] = field(default_factory=dict)
 
 
@@ -58,7 +66,10 @@ def session_options(options: RuntimeOptions, manifest: Manifest | None = None) -
     so.intra_op_num_threads = options.intra_op_threads
     so.inter_op_num_threads = options.inter_op_threads
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    for key, value in options.extra_session_config.items():
+    spin = "1" if options.allow_spinning else "0"
+    entries = {"session.intra_op.allow_spinning": spin, "session.inter_op.allow_spinning": spin}
+    entries.update(options.extra_session_config)
+    for key, value in entries.items():
         so.add_session_config_entry(key, value)
     if manifest is not None and manifest.custom_ops:
         register_custom_ops(so, manifest.custom_ops)

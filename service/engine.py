@@ -130,7 +130,7 @@ class Engine:
         self,
         runtime: ModelRuntime,
         max_batch_size: int = 8,
-        max_queue_delay_s: float = 0.002,
+        max_queue_delay_s: float = 0.0,
         max_queue_size: int = 64,
         retry_after_s: int = 1,
         on_batch: Callable[[BatchStats], None] | None = None,

@@ -98,6 +98,7 @@ class PlanService:
                     intra_op_threads=s.intra_op_threads,
                     inter_op_threads=s.inter_op_threads,
                     graph_optimization=s.graph_optimization,
+                    allow_spinning=s.allow_spinning,
                     verify_hashes=s.verify_hashes,
                 ),
             )

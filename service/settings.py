@@ -28,6 +28,7 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535, description="port `resworld serve` binds")
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime threads inside one op (0 = its default)")
     inter_op_threads: int = Field(1, ge=0, description="onnxruntime threads across ops")
+    allow_spinning: bool = Field(False, description="let idle onnxruntime threads spin-wait (faster only on otherwise idle, dedicated cores)")
     graph_optimization: str = Field("all", description="onnxruntime graph optimisation: disable|basic|extended|all")
     verify_hashes: bool = Field(True, description="refuse graphs whose sha256 differs from the manifest")
     warmup: bool = Field(True, description="run a dummy batch before /readyz turns ready")
@@ -52,7 +53,9 @@ class Settings(BaseSettings):
 
     # --- dynamic batching
     max_batch_size: int = Field(8, gt=0, description="frames in one onnxruntime batch")
-    max_queue_delay_ms: float = Field(2.0, ge=0, description="how long the first frame of a batch waits for company")
+    max_queue_delay_ms: float = Field(
+        0.0, ge=0, description="how long the first frame of a batch waits for company (0: batch only what is already queued)"
+    )
     max_queue_size: int = Field(64, gt=0, description="frames waiting for the engine; beyond this: 503")
     retry_after_s: int = Field(1, ge=0, description="Retry-After header on 503")
 

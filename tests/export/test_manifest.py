@@ -104,3 +104,16 @@ def test_unknown_custom_ops_are_refused():
 def test_graph_names_are_the_manifest_keys(tiny_export):
     assert tuple(tiny_export.manifest.graphs) == GRAPH_NAMES
     assert sorted(p.name for p in tiny_export.model_dir.iterdir()) == sorted([MANIFEST_NAME] + [f"{g}.onnx" for g in GRAPH_NAMES])
+
+
+def test_session_options_turn_spinning_off_unless_asked():
+    from export.runtime import session_options
+
+    def spin(options):
+        so = session_options(options)
+        return [so.get_session_config_entry(f"session.{pool}.allow_spinning") for pool in ("intra_op", "inter_op")]
+
+    assert spin(RuntimeOptions()) == ["0", "0"]
+    assert spin(RuntimeOptions(allow_spinning=True)) == ["1", "1"]
+    overridden = RuntimeOptions(extra_session_config={"session.intra_op.allow_spinning": "1"})
+    assert spin(overridden) == ["1", "0"]  # an explicit entry wins over the field

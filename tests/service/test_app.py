@@ -418,3 +418,14 @@ def test_metrics_are_per_app(warp_model, client_factory):
     for name in ("resworld_queue_seconds", "resworld_stage_seconds", "resworld_request_latency_seconds", "resworld_batch_size",
                  "resworld_active_sessions", "resworld_cached_bytes", "resworld_session_evictions_total", "resworld_failures_total"):
         assert name in a.get("/metrics").text
+
+
+@pytest.mark.parametrize("allow_spinning", [False, True])
+def test_runtime_settings_reach_every_onnxruntime_session(warp_model, client_factory, allow_spinning):
+    client = client_factory(warp_model.model_dir, allow_spinning=allow_spinning, intra_op_threads=1)
+    sessions = client.app.state.service.engine.runtime.sessions
+    assert set(sessions) == {"image_stage", "bev_stage", "head"}
+    for session in sessions.values():
+        so = session.get_session_options()
+        assert so.intra_op_num_threads == 1
+        assert so.get_session_config_entry("session.intra_op.allow_spinning") == ("1" if allow_spinning else "0")
