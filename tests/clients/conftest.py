@@ -7,15 +7,12 @@ Scenes for the load tester are small synthetic-world scenes rendered once.
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
-import time
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from service.process import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 API_KEY = "test-key-123"
@@ -33,63 +30,12 @@ def tiny_model_dir(tmp_path_factory) -> Path:
     return out
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@dataclass
-class Server:
-    url: str
-    process: subprocess.Popen
-    api_key: str | None = None
-
-
-def start_server(model_dir: Path, **env_overrides: str) -> Server:
-    """``resworld serve`` on a free loopback port; returns once ``/readyz`` is 200."""
-    import httpx
-
-    port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="2", RESWORLD_LOG_LEVEL="warning")
-    env.update(env_overrides)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "resworld.cli", "serve", "--model-dir", str(model_dir), "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}: {proc.stdout.read().decode()[-3000:]}")
-        try:
-            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
-                return Server(url, proc, env_overrides.get("RESWORLD_API_KEY"))
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    proc.kill()
-    raise TimeoutError("server did not turn ready")
-
-
-def stop_server(server: Server) -> None:
-    server.process.terminate()
-    try:
-        server.process.wait(15)
-    except subprocess.TimeoutExpired:
-        server.process.kill()
-        server.process.wait(5)
-
-
 @pytest.fixture(scope="session")
-def server(tiny_model_dir) -> Server:
+def server(tiny_model_dir) -> Iterator[ServerProcess]:
     """The served tiny model, with an API key (the SDK sends it; the tests check it is needed)."""
-    srv = start_server(tiny_model_dir, RESWORLD_API_KEY=API_KEY)
-    yield srv
-    stop_server(srv)
+    settings = {"RESWORLD_INTRA_OP_THREADS": "2", "RESWORLD_API_KEY": API_KEY}
+    with ServerProcess(tiny_model_dir, settings) as srv:
+        yield srv
 
 
 @pytest.fixture(scope="session")

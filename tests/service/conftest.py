@@ -10,9 +10,6 @@ from __future__ import annotations
 
 import base64
 import io
-import socket
-import subprocess
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -270,57 +267,8 @@ def metric(client, name: str, **labels: str) -> float | None:
     return None
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@dataclass
-class Server:
-    url: str
-    ws_url: str
-    process: subprocess.Popen
-
-
-def start_server(model_dir: Path, env_overrides: dict[str, str] | None = None) -> Server:
-    """``resworld serve`` in a subprocess on a free loopback port; waits for /readyz."""
-    import os
-
-    import httpx
-
-    port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="2", RESWORLD_LOG_LEVEL="warning")
-    env.update(env_overrides or {})
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "resworld.cli", "serve", "--model-dir", str(model_dir), "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}: {proc.stdout.read().decode()[-3000:]}")
-        try:
-            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
-                return Server(url, f"ws://127.0.0.1:{port}", proc)
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    proc.kill()
-    raise TimeoutError("server did not turn ready")
-
-
-def stop_server(server: Server) -> None:
-    server.process.terminate()
-    try:
-        server.process.wait(15)
-    except subprocess.TimeoutExpired:
-        server.process.kill()
-        server.process.wait(5)
+# what ``service.process.ServerProcess`` gets from these tests: two onnxruntime threads (two cores here)
+SERVER_SETTINGS = {"RESWORLD_INTRA_OP_THREADS": "2"}
 
 
 # --------------------------------------------------------------------------- streams with their offline answers

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.service.conftest import ROOT, free_port
+from service.process import free_port
+from tests.service.conftest import ROOT
 
 
 def test_serve_extra_and_runtime_image_have_no_torch():

@@ -10,14 +10,14 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from tests.service.conftest import assert_matches_offline, frame_json, frame_msgpack, start_server, stop_server
+from service.process import ServerProcess
+from tests.service.conftest import SERVER_SETTINGS, assert_matches_offline, frame_json, frame_msgpack
 
 
 @pytest.fixture(scope="module")
 def server(any_model):
-    srv = start_server(any_model.model_dir, {"RESWORLD_MAX_BATCH_SIZE": "2"})
-    yield srv
-    stop_server(srv)
+    with ServerProcess(any_model.model_dir, {**SERVER_SETTINGS, "RESWORLD_MAX_BATCH_SIZE": "2"}) as srv:
+        yield srv
 
 
 def test_websocket_stream_equals_offline(server, any_model, references):
