@@ -185,7 +185,7 @@ def _service(request: Request) -> PlanService:
 def _auth_dependency(settings: Settings):
     key = settings.api_key.get_secret_value() if settings.api_key else None
 
-    def check(request: Request) -> None:
+    async def check(request: Request) -> None:  # async: a sync dependency costs a thread-pool hop per request
         if key is not None and not _authorized(request.headers.get("authorization"), key):
             raise Unauthorized()
 

@@ -156,6 +156,7 @@ class PlanService:
             image_width=int(m.image_width),
             opset=int(m.opset),
             deform_op=m.deform_op,
+            precision=dict(m.precision),
             conventions=dict(m.conventions),
             parity=dict(m.parity),
             versions=dict(m.versions),
@@ -187,7 +188,9 @@ class PlanService:
     # ------------------------------------------------------------------ planning
 
     def _prepare_all(self, frames: Sequence[tuple[str, FrameBase, str]]) -> list[tuple[FrameInput, float]]:
-        return [prepare_frame(frame, self.spec, field) for _, frame, field in frames]
+        # runs off the decode pool (asyncio.to_thread) and fans the cameras out to it: a pool
+        # worker that waited on its own pool could deadlock once every worker did
+        return [prepare_frame(frame, self.spec, field, self.decode_pool.map) for _, frame, field in frames]
 
     async def plan(
         self, frames: Sequence[tuple[str, FrameBase, str]], all_modes: bool, arrival: float | None = None
@@ -203,8 +206,7 @@ class PlanService:
                 "frames",
                 code="too_many_frames",
             )
-        loop = asyncio.get_running_loop()
-        prepared = await loop.run_in_executor(self.decode_pool, self._prepare_all, frames)
+        prepared = await asyncio.to_thread(self._prepare_all, frames)
 
         # per session, frames in timestamp order (stable: request order breaks no ties, duplicates are refused)
         order: dict[str, list[int]] = {}

@@ -8,6 +8,7 @@ typed :class:`service.errors.ServiceError` naming the field, e.g.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,9 +99,8 @@ def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.nd
     return pixels, k, c2e, post_rot, post_tran
 
 
-def prepare_frame(frame: FrameBase, spec: InputSpec, field: str) -> tuple[FrameInput, float]:
-    """Validate and decode one frame; returns it and its decode time in ms."""
-    start = time.perf_counter()
+def check_frame(frame: FrameBase, spec: InputSpec, field: str) -> np.ndarray:
+    """The frame-level checks (pose, camera names); returns the pose as float64 (4, 4)."""
     pose = np.asarray(frame.ego_to_global, dtype=np.float64)
     problem = check_rigid(pose)
     if problem:
@@ -119,7 +119,28 @@ def prepare_frame(frame: FrameBase, spec: InputSpec, field: str) -> tuple[FrameI
             join(field, f"cameras.{extra[0]}"),
             code="unknown_camera",
         )
-    per_cam = [prepare_camera(frame.cameras[name], spec, join(field, f"cameras.{name}")) for name in spec.cameras]
+    return pose
+
+
+def prepare_frame(
+    frame: FrameBase,
+    spec: InputSpec,
+    field: str,
+    map_cameras: Callable[[Callable[[str], tuple], Iterable[str]], Iterable[tuple]] = map,
+) -> tuple[FrameInput, float]:
+    """Validate and decode one frame; returns it and its decode time in ms.
+
+    ``map_cameras`` maps the per-camera work over the model's camera names, in
+    order (the service passes its decode pool's ``map`` to decode the cameras in
+    parallel); an error is raised for the first camera in that order either way.
+    """
+    start = time.perf_counter()
+    pose = check_frame(frame, spec, field)
+
+    def camera(name: str) -> tuple:
+        return prepare_camera(frame.cameras[name], spec, join(field, f"cameras.{name}"))
+
+    per_cam = list(map_cameras(camera, spec.cameras))
     images, intrinsics, cam_to_ego, post_rot, post_tran = (np.stack(parts) for parts in zip(*per_cam))
     status = None if frame.ego_status is None else np.asarray(frame.ego_status, dtype=np.float64)
     out = FrameInput(
