@@ -24,11 +24,7 @@ from __future__ import annotations
 
 import gc
 import json
-import logging
 import shutil
-import subprocess
-import sys
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,6 +33,7 @@ import numpy as np
 
 from export.manifest import GRAPH_NAMES
 from export.pipeline import plan_offline
+from export.quantize import QUANT_OPS, quantize_in_subprocess, record_feeds, render_dataset
 
 from bench.machine import cpu_flags
 from bench.models import RunGraph, ort_runtime, torch_runner
@@ -44,7 +41,6 @@ from bench.report import fmt, fmt_ms, fmt_x
 from bench.timing import measure, ratio
 from bench.workload import stateful_step
 
-QUANT_OPS = ("Conv",)  # see the module docstring: geometry and attention MatMuls stay fp32
 INT8_VARIANTS = {"int8 (image + bev)": ("image_stage", "bev_stage"), "int8 (all graphs)": GRAPH_NAMES}
 HEADLINE_INT8 = "int8 (image + bev)"
 SLOW_FACTOR = 3.0  # a probed variant this much slower than fp32 on one image-stage call is not measured further
@@ -56,104 +52,11 @@ PROBED = ("onnxruntime fp16",)  # variants that may lack fast CPU kernels (minut
 
 def ensure_dataset(cache_dir: Path, height: int, width: int, scenes: int, frames: int, seed: int, log) -> Path:
     """A cached synthetic dataset (half train for calibration, half val held out)."""
-    from clients.world import RenderConfig, write_dataset
-
     root = Path(cache_dir) / f"synth-{height}x{width}-s{scenes}-f{frames}-seed{seed}"
-    if (root / "index.json").is_file():
-        return root
-    log(f"precision: writing a synthetic dataset ({scenes} scenes x {frames} frames at {height}x{width}) to {root}")
-    tmp = root.with_name(root.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    write_dataset(tmp, scenes, seed, frames_per_scene=frames, render=RenderConfig(height=height, width=width),
-                  val_fraction=0.5, write_depth=False)
-    tmp.rename(root)
-    return root
-
-
-def _batch(sample: dict[str, Any]) -> dict[str, np.ndarray]:
-    from model.evaluate import INPUT_KEYS
-
-    return {k: np.asarray(sample[k])[None] for k in INPUT_KEYS}
-
-
-def record_feeds(run: RunGraph, config: dict[str, Any], samples: list[dict[str, Any]]) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Every graph's real inputs while ``run`` plans ``samples``, split into batch-1 feeds."""
-    recorded: dict[str, list[dict[str, np.ndarray]]] = {g: [] for g in GRAPH_NAMES}
-
-    def recording(graph: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
-        batch = int(next(iter(feeds.values())).shape[0])
-        for i in range(batch):  # batch 1 keeps the calibrator's intermediate outputs small
-            recorded[graph].append({k: np.ascontiguousarray(v[i : i + 1]) for k, v in feeds.items()})
-        return run(graph, **feeds)
-
-    for sample in samples:
-        plan_offline(recording, config, **_batch(sample))
-    return recorded
+    return render_dataset(root, height, width, scenes, frames, seed, log)
 
 
 # --------------------------------------------------------------------------- quantisation
-
-
-class _Reader:
-    """``CalibrationDataReader`` over recorded feeds."""
-
-    def __init__(self, feeds: list[dict[str, np.ndarray]]):
-        self.feeds = feeds
-        self._it = iter(feeds)
-
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self._it, None)
-
-    def __len__(self) -> int:
-        return len(self.feeds)
-
-
-def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
-    """Static QDQ quantisation of one graph (the exporter already folded BatchNorm into the convs,
-    so ``quant_pre_process`` adds nothing here but a 60 % higher peak memory on official)."""
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-
-    class Reader(_Reader, CalibrationDataReader):
-        pass
-
-    root = logging.getLogger()
-    quiet = _DropMessages("pre-processing before quantization")  # the quantiser's advice, answered above
-    root.addFilter(quiet)
-    try:
-        quantize_static(
-            str(src), str(dst), Reader(feeds),
-            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(QUANT_OPS), per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-        )
-    finally:
-        root.removeFilter(quiet)
-
-
-class _DropMessages(logging.Filter):
-    def __init__(self, text: str):
-        super().__init__()
-        self.text = text
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return self.text not in record.getMessage()
-
-
-def quantize_in_subprocess(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
-    """:func:`quantize_graph` in a child process: calibrating official peaks at several GB, and
-    all of it is returned to the system when the child exits."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "feeds.npz"
-        np.savez(path, **{f"{i}:{name}": value for i, f in enumerate(feeds) for name, value in f.items()})
-        subprocess.run([sys.executable, "-m", "bench.precision", "quantize", str(src), str(dst), str(path)], check=True)
-
-
-def _load_feeds(path: Path) -> list[dict[str, np.ndarray]]:
-    feeds: dict[int, dict[str, np.ndarray]] = {}
-    with np.load(path) as z:
-        for key in z.files:
-            i, name = key.split(":", 1)
-            feeds.setdefault(int(i), {})[name] = z[key]
-    return [feeds[i] for i in sorted(feeds)]
 
 
 def ensure_int8(ctx, bm, recorded: dict[str, list[dict[str, np.ndarray]]], calib_id: str) -> Path:
@@ -395,16 +298,3 @@ def markdown_precision(result: dict[str, Any]) -> list[str]:
                      "difference is a meaningful accuracy cost. Pass `--tiny-checkpoint` (or ship `weights/tiny.safetensors`) "
                      "for the metric change of a trained model.")
     return lines
-
-
-def main(argv: list[str]) -> int:
-    """``python -m bench.precision quantize SRC DST FEEDS.npz`` (used by :func:`quantize_in_subprocess`)."""
-    if len(argv) != 4 or argv[0] != "quantize":
-        print("usage: python -m bench.precision quantize SRC DST FEEDS.npz", file=sys.stderr)
-        return 2
-    quantize_graph(Path(argv[1]), Path(argv[2]), _load_feeds(Path(argv[3])))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))

@@ -96,6 +96,9 @@ class Manifest:
     versions: dict[str, str] = field(default_factory=dict)
     conventions: dict[str, str] = field(default_factory=lambda: dict(CONVENTIONS))
     exporter: str = "dynamo"  # torch.onnx exporter that wrote the graphs (added after format 1; optional)
+    # graph name -> "fp32" | "int8" (``resworld quantize``); optional, fp32 everywhere when absent
+    precision: dict[str, str] = field(default_factory=lambda: {name: "fp32" for name in GRAPH_NAMES})
+    quantization: dict[str, Any] | None = None  # the int8 recipe and calibration data, when quantised
     format_version: int = FORMAT_VERSION
 
     @property

@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ablation": ("model.cli_ablation", "train and evaluate the paper's ablation variants side by side"),
     "eval": ("model.cli_eval", "open-loop L2 and collision rate of a checkpoint or exported model"),
     "export": ("export.cli", "export a model to ONNX stage graphs with a manifest"),
+    "quantize": ("export.quantize", "write an int8 (static QDQ) copy of an export, calibrated on synthetic frames"),
     "synth": ("clients.world.cli", "generate a synthetic driving dataset"),
     "serve": ("service.cli", "serve an exported model over HTTP and websocket"),
     "example-request": ("clients.example", "write a POST /v1/plan body for one synthetic frame"),

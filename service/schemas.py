@@ -234,6 +234,7 @@ class ModelInfo(_Wire):
     image_width: int
     opset: int
     deform_op: str
+    precision: dict[str, str] = Field(description="per graph: fp32, or int8 after `resworld quantize`")
     conventions: dict[str, str]
     parity: dict[str, Any]
     versions: dict[str, str]

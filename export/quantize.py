@@ -1,0 +1,333 @@
+"""int8 after export: static QDQ quantisation of an export's convolutions.
+
+    resworld quantize --model-dir artifacts/tiny --out artifacts/tiny-int8
+    resworld quantize --model-dir artifacts/official --out artifacts/official-int8 --calibration-data data/synth-256x704
+
+Recipe (``RECIPE``): onnxruntime ``quantize_static``, QDQ format, per-channel int8
+weights, uint8 activations, MinMax ranges, **convolutions only**, by default in the
+image and bev stages. The bev stage's MatMuls project BEV points into the cameras
+(metres and pixels) and the head's attention is small and sensitive, so both stay
+fp32 (docs/export.md has the measured cost of quantising them too).
+
+Calibration inputs are each graph's real inputs while the fp32 export plans
+samples of a ``resworld synth`` dataset (its ``train`` split); the ``val`` split is
+held out to measure what int8 costs: the max waypoint difference against the fp32
+export, recorded in the new manifest's ``parity``. Without ``--calibration-data`` a
+small dataset is rendered at the model's input size first. A model trained on real
+camera data should be calibrated on frames like the ones it will serve.
+
+The output is a complete model directory: the manifest is the source's with the
+quantised graphs' hashes, ``precision`` per graph and a ``quantization`` record.
+Exit status: 0 on success; 1 when quantising fails; 2 on bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from export.manifest import GRAPH_NAMES, Manifest, sha256_file
+from export.pipeline import RunGraph, plan_offline
+
+QUANT_OPS = ("Conv",)
+RECIPE = "static QDQ, per-channel int8 weights, uint8 activations, MinMax ranges"
+INPUT_KEYS = ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran", "ego_to_global", "can_bus", "command")
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class QuantizeOptions:
+    """What ``quantize_model`` quantises and with how much data.
+
+    Args:
+        graphs: the graphs whose convolutions become int8 (the rest are copied).
+        calibration_samples: k + 1 frame samples of the ``train`` split planned to record ranges.
+        held_out_samples: samples of the ``val`` split the int8/fp32 difference is measured on.
+        scenes, frames_per_scene, seed: the dataset rendered when none is given.
+        threads: onnxruntime intra-op threads while recording and comparing.
+    """
+
+    graphs: tuple[str, ...] = ("image_stage", "bev_stage")
+    calibration_samples: int = 8
+    held_out_samples: int = 4
+    scenes: int = 4
+    frames_per_scene: int = 12
+    seed: int = 11
+    threads: int = 0
+
+    def check(self) -> None:
+        unknown = [g for g in self.graphs if g not in GRAPH_NAMES]
+        if unknown or not self.graphs:
+            raise ValueError(f"graphs must be a non-empty subset of {list(GRAPH_NAMES)}, got {list(self.graphs)}")
+        if self.calibration_samples < 1 or self.held_out_samples < 1:
+            raise ValueError("calibration_samples and held_out_samples must be >= 1")
+
+
+class QuantizeError(RuntimeError):
+    """Quantisation failed or produced a graph that does not load."""
+
+
+# --------------------------------------------------------------------------- calibration data
+
+
+def batch_of(sample: dict[str, Any]) -> dict[str, np.ndarray]:
+    """One dataset sample as a batch of one, keyed like ``plan_offline``'s arguments."""
+    return {k: np.asarray(sample[k])[None] for k in INPUT_KEYS}
+
+
+def record_feeds(run: RunGraph, config: dict[str, Any], samples: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Every graph's real inputs while ``run`` plans ``samples``, split into batch-1 feeds."""
+    recorded: dict[str, list[dict[str, np.ndarray]]] = {g: [] for g in GRAPH_NAMES}
+
+    def recording(graph: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+        batch = int(next(iter(feeds.values())).shape[0])
+        for i in range(batch):  # batch 1 keeps the calibrator's intermediate outputs small
+            recorded[graph].append({k: np.ascontiguousarray(v[i : i + 1]) for k, v in feeds.items()})
+        return run(graph, **feeds)
+
+    for sample in samples:
+        plan_offline(recording, config, **batch_of(sample))
+    return recorded
+
+
+def render_dataset(root: Path, height: int, width: int, scenes: int, frames: int, seed: int, log: Log) -> Path:
+    """A synthetic dataset of ``height`` x ``width`` images (half train, half val) at ``root``; kept if there."""
+    from clients.world import RenderConfig, write_dataset
+
+    if (root / "index.json").is_file():
+        return root
+    log(f"rendering {scenes} synthetic scenes x {frames} frames at {height}x{width} for calibration")
+    tmp = root.with_name(root.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_dataset(tmp, scenes, seed, frames_per_scene=frames, render=RenderConfig(height=height, width=width),
+                  val_fraction=0.5, write_depth=False)
+    tmp.rename(root)
+    return root
+
+
+def split_samples(root: Path, manifest: Manifest, options: QuantizeOptions) -> tuple[list[dict], list[dict]]:
+    """Evenly spread calibration samples of ``train`` and the first held-out samples of ``val``."""
+    from clients.world import SynthDataset
+    from model.data import SampleTable
+
+    dataset = SynthDataset(root)
+    size = (int(dataset.index["height"]), int(dataset.index["width"]))
+    if size != (manifest.image_height, manifest.image_width):
+        raise ValueError(f"{root}: images are {size[1]}x{size[0]}, the model takes {manifest.image_width}x{manifest.image_height}")
+    if list(dataset.index["camera_names"]) != list(manifest.cameras):
+        raise ValueError(f"{root}: cameras {dataset.index['camera_names']} differ from the model's {manifest.cameras}")
+    k = int(manifest.num_frames) - 1
+    calib = SampleTable(dataset, "train", k)
+    held_out = SampleTable(dataset, "val", k)
+    if len(calib) == 0 or len(held_out) == 0:
+        raise ValueError(f"{root}: needs k + 1 = {k + 1} consecutive frames in both its train and val splits")
+    picks = np.linspace(0, len(calib) - 1, min(options.calibration_samples, len(calib))).astype(int)
+    return [calib[int(i)] for i in picks], [held_out[i] for i in range(min(options.held_out_samples, len(held_out)))]
+
+
+# --------------------------------------------------------------------------- quantisation
+
+
+class _DropMessages(logging.Filter):
+    def __init__(self, text: str):
+        super().__init__()
+        self.text = text
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self.text not in record.getMessage()
+
+
+def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]], op_types: Sequence[str] = QUANT_OPS) -> None:
+    """Static QDQ quantisation of one graph (the exporter already folded BatchNorm into the convs,
+    so ``quant_pre_process`` adds nothing here but a 60 % higher peak memory on official)."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._it = iter(feeds)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self._it, None)
+
+    root = logging.getLogger()
+    quiet = _DropMessages("pre-processing before quantization")  # the quantiser's advice, answered above
+    root.addFilter(quiet)
+    try:
+        quantize_static(
+            str(src), str(dst), Reader(),
+            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(op_types), per_channel=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+        )
+    finally:
+        root.removeFilter(quiet)
+
+
+def quantize_in_subprocess(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
+    """:func:`quantize_graph` in a child process: calibrating official peaks at several GB, and
+    all of it goes back to the system when the child exits."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "feeds.npz"
+        np.savez(path, **{f"{i}:{name}": value for i, f in enumerate(feeds) for name, value in f.items()})
+        done = subprocess.run([sys.executable, "-m", "export.quantize", "_graph", str(src), str(dst), str(path)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise QuantizeError(f"quantising {src.name} failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}")
+
+
+def _load_feeds(path: Path) -> list[dict[str, np.ndarray]]:
+    feeds: dict[int, dict[str, np.ndarray]] = {}
+    with np.load(path) as z:
+        for key in z.files:
+            i, name = key.split(":", 1)
+            feeds.setdefault(int(i), {})[name] = z[key]
+    return [feeds[i] for i in sorted(feeds)]
+
+
+def _waypoints(run: RunGraph, config: dict[str, Any], samples: Sequence[dict[str, Any]]) -> np.ndarray:
+    """Cumulative final waypoints of every command mode, (S, modes, steps, 2) float64."""
+    outs = [plan_offline(run, config, **batch_of(s))["final_trajectory"][0] for s in samples]
+    return np.cumsum(np.asarray(outs, dtype=np.float64), axis=-2)
+
+
+def quantize_model(
+    model_dir: str | Path,
+    out_dir: str | Path,
+    options: QuantizeOptions | None = None,
+    calibration_data: str | Path | None = None,
+    log: Log = print,
+) -> Manifest:
+    """Write an int8 copy of the export in ``model_dir`` to ``out_dir``; returns its manifest."""
+    from export.runtime import RuntimeOptions, load_model
+
+    options = options or QuantizeOptions()
+    options.check()
+    model_dir, out_dir = Path(model_dir), Path(out_dir)
+    if out_dir.resolve() == model_dir.resolve():
+        raise ValueError("--out must differ from --model-dir (the fp32 export is the reference)")
+    source = Manifest.load(model_dir)
+    if "int8" in source.precision.values():
+        raise ValueError(f"{model_dir} is already quantised ({source.precision}); quantise its fp32 source")
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        if calibration_data is None:
+            root = render_dataset(Path(tmp) / "calibration", source.image_height, source.image_width,
+                                  options.scenes, options.frames_per_scene, options.seed, log)
+            data_source = f"synthetic world, {options.scenes} scenes x {options.frames_per_scene} frames, seed {options.seed}"
+        else:
+            root = Path(calibration_data)
+            if not (root / "index.json").is_file():
+                raise ValueError(f"--calibration-data {root}: not a dataset directory (no index.json; see `resworld synth`)")
+            data_source = f"dataset {root.name}"
+        calib, held_out = split_samples(root, source, options)
+
+        fp32 = load_model(model_dir, RuntimeOptions(intra_op_threads=options.threads))
+        log(f"recording calibration inputs from {len(calib)} samples")
+        recorded = record_feeds(fp32.run, source.config, calib)
+        reference = _waypoints(fp32.run, source.config, held_out)
+        del fp32
+
+        staging = out_dir.with_name(out_dir.name + ".partial")
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        manifest = Manifest.from_dict(source.to_dict())
+        for graph in GRAPH_NAMES:
+            src = model_dir / source.graphs[graph].file
+            dst = staging / source.graphs[graph].file
+            if graph in options.graphs:
+                log(f"quantising {graph} on {len(recorded[graph])} calibration inputs")
+                quantize_in_subprocess(src, dst, recorded[graph])
+            else:
+                shutil.copyfile(src, dst)
+            manifest.graphs[graph].sha256 = sha256_file(dst)
+        manifest.precision = {g: ("int8" if g in options.graphs else "fp32") for g in GRAPH_NAMES}
+        manifest.model_version = f"{source.model_version}+int8"
+        manifest.quantization = {
+            "recipe": RECIPE,
+            "op_types": list(QUANT_OPS),
+            "graphs": list(options.graphs),
+            "calibration": f"{data_source}: {len(calib)} samples of the train split",
+            "source_model_hash": source.model_hash,
+        }
+        manifest.save(staging)
+
+        int8 = load_model(staging, RuntimeOptions(intra_op_threads=options.threads))
+        quantised = _waypoints(int8.run, manifest.config, held_out)
+        del int8
+        manifest.parity = dict(manifest.parity)
+        manifest.parity["int8_vs_fp32"] = {
+            "max_waypoint_diff_m": float(np.abs(quantised - reference).max()),
+            "mean_waypoint_diff_m": float(np.abs(quantised - reference).mean()),
+            "held_out_samples": len(held_out),
+            "held_out": f"{data_source}: val split",
+        }
+        manifest.save(staging)
+    shutil.rmtree(out_dir, ignore_errors=True)
+    staging.rename(out_dir)
+    log(f"wrote {out_dir} in {time.perf_counter() - start:.0f} s; held-out max waypoint difference vs fp32 "
+        f"{manifest.parity['int8_vs_fp32']['max_waypoint_diff_m']:.4f} m on {len(held_out)} samples")
+    return manifest
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = QuantizeOptions()
+    parser.add_argument("--model-dir", type=Path, required=True, help="the fp32 export (manifest.json + three graphs)")
+    parser.add_argument("--out", type=Path, required=True, help="the int8 model directory to write")
+    parser.add_argument("--calibration-data", type=Path, default=None,
+                        help="a `resworld synth`-format dataset at the model's input size (default: render one)")
+    parser.add_argument("--graphs", default=",".join(defaults.graphs),
+                        help=f"graphs whose convolutions become int8 (default {','.join(defaults.graphs)})")
+    parser.add_argument("--calibration-samples", type=int, default=defaults.calibration_samples)
+    parser.add_argument("--held-out-samples", type=int, default=defaults.held_out_samples)
+    parser.add_argument("--threads", type=int, default=defaults.threads, help="onnxruntime threads (0 = its default)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from export.manifest import ManifestError
+
+    try:
+        options = QuantizeOptions(
+            graphs=tuple(g.strip() for g in args.graphs.split(",") if g.strip()),
+            calibration_samples=args.calibration_samples,
+            held_out_samples=args.held_out_samples,
+            threads=args.threads,
+        )
+        options.check()
+    except ValueError as exc:
+        print(f"resworld quantize: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        quantize_model(args.model_dir, args.out, options, args.calibration_data)
+    except (ValueError, ManifestError) as exc:
+        print(f"resworld quantize: error: {exc}", file=sys.stderr)
+        return 2
+    except QuantizeError as exc:
+        print(f"resworld quantize: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    """``python -m export.quantize _graph SRC DST FEEDS.npz`` (the child of :func:`quantize_in_subprocess`)."""
+    if len(argv) != 4 or argv[0] != "_graph":
+        print("usage: python -m export.quantize _graph SRC DST FEEDS.npz (use `resworld quantize`)", file=sys.stderr)
+        return 2
+    quantize_graph(Path(argv[1]), Path(argv[2]), _load_feeds(Path(argv[3])))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
