@@ -16,7 +16,8 @@ TARGETS: dict[str, tuple[str, float, str]] = {
     "ort_vs_torch_official": (">=", 2.5, "onnxruntime per frame >= 2.5x PyTorch eager (official)"),
     "stateful_vs_stateless_warp": (">=", 2.5, "stateful per frame >= 2.5x recomputing k + 1 frames (warp)"),
     "stateful_vs_stateless_project": (">=", 1.8, "stateful per frame >= 1.8x recomputing k + 1 frames (project)"),
-    "service_overhead_pct": ("<=", 5.0, "service overhead <= 5 % of model time, concurrency 1, binary encoding"),
+    "service_overhead_pct": ("<=", 5.0, "service overhead <= 5 % of model time, concurrency 1, binary encoding (official)"),
+    "service_overhead_pct_tiny": ("<=", 5.0, "the same with the tiny model (20 ms per frame)"),
     "image_stage_pct_of_peak": (">=", 70.0, "image stage (official) >= 70 % of measured fp32 matmul peak"),
     "int8_speedup": (">=", 2.0, "int8 >= 2x fp32, accuracy cost stated"),
 }
@@ -39,7 +40,8 @@ def ratios_and_targets(results: dict[str, Any], smoke: bool) -> tuple[dict[str, 
     values["ort_vs_torch_official"] = (_get(results, "stages", "configs", "official", "per_frame", "speedup"), "official")
     values["stateful_vs_stateless_warp"] = (_get(results, "stateful", "headline", "warp"), "tiny")
     values["stateful_vs_stateless_project"] = (_get(results, "stateful", "headline", "project"), "tiny")
-    values["service_overhead_pct"] = (_get(results, "overhead", "headline", "overhead_pct"), "tiny")
+    values["service_overhead_pct"] = (_get(results, "overhead", "headline", "overhead_pct"), _get(results, "overhead", "headline_config") or "tiny")
+    values["service_overhead_pct_tiny"] = (_get(results, "overhead", "headlines", "tiny", "overhead_pct"), "tiny")
     roof = _get(results, "roofline", "headline") or {}
     values["image_stage_pct_of_peak"] = (roof.get("image_stage_pct_of_peak"), roof.get("config"))
     prec = _get(results, "precision", "headline") or {}

@@ -119,38 +119,60 @@ SERVER_VARIANTS: dict[str, tuple[dict[str, Any], dict[str, str]]] = {
 DEFAULT_SERVER = next(iter(SERVER_VARIANTS))
 
 
-def run_overhead(ctx) -> dict[str, Any]:
+def _overhead_rows(ctx, bm, count: int, variants, encodings) -> tuple[list[dict[str, Any]], float | None]:
+    """Stream ``count`` rendered frames to one server per variant; per-request medians per encoding."""
     from clients.sdk import PlanRequest, encode, frame_from_world
 
-    bm = ctx.model("tiny")
     m = bm.manifest
-    count = 6 if ctx.smoke else 40
-    warm = 2  # session start (stand-in history) and first-call allocation
     frames = _world_frames(ctx, m.image_height, m.image_width, count)
-    variants = list(SERVER_VARIANTS.items())
-    if ctx.smoke:
-        variants = [variants[0], variants[-1]]
-    rows = []
+    warm = WARMUP_FRAMES
+    rows, floor = [], None
     for server_label, (extra, session_config) in variants:
         with ServerProcess(bm.model_dir, _server_settings(ctx, **extra), ctx.ort_config(session_config)) as server:
-            for i, (label, encoding, image_format) in enumerate(ENCODINGS):
+            for i, (label, encoding, image_format) in enumerate(encodings):
                 if server_label != DEFAULT_SERVER and (encoding, image_format) != ("msgpack", "jpeg"):
                     continue
                 sid = f"overhead-{i}"
-                ctx.log(f"overhead: {label}, server {server_label}, {count} frames")
+                ctx.log(f"overhead: {bm.name}, {label}, server {server_label}, {count} frames")
                 bodies = [
                     encode(PlanRequest(frames=[frame_from_world(f, session_id=sid, image_format=image_format)]), encoding)
                     for f in frames
                 ]
                 measured = _stream(server.url, bodies, encoding)[warm:]
-                rows.append({"server": server_label, "encoding": label, "wire": encoding, "image_format": image_format,
-                             **_summarise(measured)})
+                rows.append({"config": bm.cfg.name, "model": bm.name, "server": server_label, "encoding": label,
+                             "wire": encoding, "image_format": image_format, **_summarise(measured)})
             if server_label == DEFAULT_SERVER:
                 floor = _http_floor(server.url, 10 if ctx.smoke else 50)
-    headline = next(r for r in rows if r["server"] == DEFAULT_SERVER and r["wire"] == "msgpack" and r["image_format"] == "jpeg")
-    official = (ctx.results.get("stages") or {}).get("configs", {}).get("official", {}).get("per_frame", {}).get("onnxruntime")
-    return {"rows": rows, "headline": headline, "frames": count, "warmup_frames": warm, "model": bm.name,
-            "http_floor_ms": floor, "official_model_ms": official["median_ms"] if official else None}
+    return rows, floor
+
+
+WARMUP_FRAMES = 2  # session start (stand-in history) and first-call allocation
+
+
+def run_overhead(ctx) -> dict[str, Any]:
+    """Tiny: every encoding and server variant. Official (not in smoke): the shipped defaults, msgpack + JPEG."""
+    variants = list(SERVER_VARIANTS.items())
+    if ctx.smoke:
+        variants = variants[:1]
+    tiny = ctx.model("tiny")
+    count = 6 if ctx.smoke else 40
+    rows, floor = _overhead_rows(ctx, tiny, count, variants, ENCODINGS)
+    headlines = {"tiny": _binary_default(rows, "tiny")}
+    if not ctx.smoke:
+        official = ctx.model("official")
+        binary = [e for e in ENCODINGS if e[1:] == ("msgpack", "jpeg")]
+        official_rows, _ = _overhead_rows(ctx, official, 10, variants[:1], binary)
+        rows += official_rows
+        headlines["official"] = _binary_default(rows, "official")
+    # the target's number: the released network where it was measured (its model time is what the service is for)
+    headline_config = "official" if "official" in headlines else "tiny"
+    return {"rows": rows, "headline": headlines[headline_config], "headline_config": headline_config,
+            "headlines": headlines, "frames": count, "warmup_frames": WARMUP_FRAMES, "model": tiny.name, "http_floor_ms": floor}
+
+
+def _binary_default(rows: list[dict[str, Any]], config: str) -> dict[str, Any]:
+    return next(r for r in rows if r["config"] == config and r["server"] == DEFAULT_SERVER
+                and r["wire"] == "msgpack" and r["image_format"] == "jpeg")
 
 
 def _http_floor(url: str, n: int) -> float:
@@ -167,32 +189,39 @@ def _http_floor(url: str, n: int) -> float:
 
 def markdown_overhead(result: dict[str, Any]) -> list[str]:
     lines = [
-        f"One session, one request at a time, {result['frames'] - result['warmup_frames']} frames of a rendered scene at 2 Hz "
-        f"(`{result['model']}`; first {result['warmup_frames']} excluded). Medians of per-request values, ms. "
+        f"One session, one request at a time, frames of a rendered scene at 2 Hz ({result['frames'] - result['warmup_frames']} "
+        f"frames{', official 8' if 'official' in (result.get('headlines') or {}) else ''}; the first {result['warmup_frames']} "
+        "of each stream excluded). Medians of per-request values, ms. "
         "Server overhead = server total - model (image + bev + head); client extra = client latency - server total; "
         "overhead % = (client - model) / model.",
         "",
-        "| server | encoding | body | client ms | server total | model | decode | batching wait | other server | client extra | **overhead %** | server-side % |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| config | server | encoding | body | client ms | server total | model | decode | batching wait | other server "
+        "| client extra | **overhead %** | server-side % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['server']} | {r['encoding']} | {fmt_bytes(r['body_bytes'])} | {fmt(r['client_ms'])} | {fmt(r['server_total_ms'])} "
-            f"| {fmt(r['model_ms'])} | {fmt(r['decode_ms'])} | {fmt(r['queue_ms'])} | {fmt(r['server_other_ms'])} "
-            f"| {fmt(r['client_minus_server_ms'])} | **{fmt(r['overhead_pct'], '.1f')}** | {fmt(r['server_overhead_pct'], '.1f')} |"
+            f"| {r.get('config', 'tiny')} | {r['server']} | {r['encoding']} | {fmt_bytes(r['body_bytes'])} | {fmt(r['client_ms'])} "
+            f"| {fmt(r['server_total_ms'])} | {fmt(r['model_ms'])} | {fmt(r['decode_ms'])} | {fmt(r['queue_ms'])} "
+            f"| {fmt(r['server_other_ms'])} | {fmt(r['client_minus_server_ms'])} | **{fmt(r['overhead_pct'], '.1f')}** "
+            f"| {fmt(r['server_overhead_pct'], '.1f')} |"
         )
-    h = result["headline"]
-    lines += ["", "Decode runs in the decode pool and counts inside the server total; the batching wait is the engine's "
-              f"`max_queue_delay_ms` window, which a lone request pays in full. An HTTP round trip alone (`GET /healthz`) "
-              f"takes {fmt(result.get('http_floor_ms'))} ms."]
-    if h.get("overhead_ms") is not None:
-        need = 20.0 * h["overhead_ms"]
-        text = (f"With the shipped settings and msgpack the service adds {h['overhead_ms']:.1f} ms per frame to "
-                f"{h['model_ms']:.1f} ms of model time; the overhead is close to fixed per request, so 5 % of model time "
-                f"needs a model of at least {need:.0f} ms per frame")
-        if result.get("official_model_ms"):
-            text += f" (official takes {result['official_model_ms']:.0f} ms per frame here: {100 * h['overhead_ms'] / result['official_model_ms']:.2f} %)"
-        lines += ["", text + "."]
+    lines += ["", "Decode (validation plus JPEG decoding, cameras in parallel on the decode pool) counts inside the server "
+              "total; the batching wait is the engine's `max_queue_delay_ms` window. An HTTP round trip alone "
+              f"(`GET /healthz`) takes {fmt(result.get('http_floor_ms'))} ms."]
+    heads = result.get("headlines") or {"tiny": result["headline"]}
+    tiny = heads.get("tiny")
+    if tiny and tiny.get("overhead_ms") is not None:
+        need = 20.0 * tiny["overhead_ms"]
+        text = (f"With the shipped settings and msgpack the service adds {tiny['overhead_ms']:.1f} ms per request to "
+                f"{tiny['model_ms']:.1f} ms of tiny model time ({tiny['overhead_pct']:.1f} %). That cost is close to fixed per "
+                f"request (HTTP, msgpack, validation, decoding six JPEGs), so 5 % of model time needs a model of at least "
+                f"{need:.0f} ms per frame")
+        off = heads.get("official")
+        if off and off.get("overhead_ms") is not None:
+            text += (f"; the official network takes {off['model_ms']:.0f} ms per frame here and the service adds "
+                     f"{off['overhead_ms']:.1f} ms to it (larger images to decode): {off['overhead_pct']:.2f} %")
+        lines += ["", text + f". The `service_overhead_pct` ratio is the {result.get('headline_config', 'tiny')} one."]
     return lines
 
 

@@ -5,7 +5,8 @@ slots hold the :class:`service.engine.CachedFrame` s the engine itself produced 
 the previous frames (the real service path, its numpy glue included). Stateless =
 ``export.pipeline.plan_offline`` on the same k + 1 frames (what the released code
 does at test time). Same onnxruntime sessions, same threads. The headline uses the
-tiny config in both temporal modes; official (project mode) is an extra row.
+tiny config in both temporal modes; official in both modes are extra rows (its
+released mode is project; warp is the same network with the BEV warped instead).
 """
 
 from __future__ import annotations
@@ -86,11 +87,11 @@ def _measure_mode(ctx, name: str) -> dict[str, Any]:
 
 def run_stateful(ctx) -> dict[str, Any]:
     rows = []
-    for mode in ("warp", "project"):
-        bm = ctx.model("tiny", mode)
+    models = [("tiny", "warp"), ("tiny", "project")] + ([] if ctx.smoke else [("official", "project"), ("official", "warp")])
+    for config, mode in models:
+        bm = ctx.model(config, mode)
+        ctx.release_runtimes()  # only this model's sessions alive while it is timed
         rows.append(_measure_mode(ctx, bm.name))
-    if not ctx.smoke:
-        rows.append(_measure_mode(ctx, ctx.model("official").name))
     headline = {r["temporal_mode"]: r["speedup"] for r in rows if r["config"] == "tiny"}
     return {"threads": ctx.threads, "rows": rows, "headline": headline}
 
