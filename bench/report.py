@@ -14,8 +14,10 @@ from typing import Any
 TARGETS: dict[str, tuple[str, float, str]] = {
     "ort_vs_torch_tiny": (">=", 2.5, "onnxruntime per frame >= 2.5x PyTorch eager (tiny)"),
     "ort_vs_torch_official": (">=", 2.5, "onnxruntime per frame >= 2.5x PyTorch eager (official)"),
-    "stateful_vs_stateless_warp": (">=", 2.5, "stateful per frame >= 2.5x recomputing k + 1 frames (warp)"),
-    "stateful_vs_stateless_project": (">=", 1.8, "stateful per frame >= 1.8x recomputing k + 1 frames (project)"),
+    "stateful_vs_stateless_warp": (">=", 2.5, "stateful per frame >= 2.5x recomputing k + 1 frames (warp, official)"),
+    "stateful_vs_stateless_project": (">=", 1.8, "stateful per frame >= 1.8x recomputing k + 1 frames (project, official)"),
+    "stateful_vs_stateless_warp_tiny": (">=", 2.5, "the same, warp, tiny"),
+    "stateful_vs_stateless_project_tiny": (">=", 1.8, "the same, project, tiny"),
     "service_overhead_pct": ("<=", 5.0, "service overhead <= 5 % of model time, concurrency 1, binary encoding (official)"),
     "service_overhead_pct_tiny": ("<=", 5.0, "the same with the tiny model (20 ms per frame)"),
     "image_stage_pct_of_peak": (">=", 70.0, "image stage (official) >= 70 % of measured fp32 matmul peak"),
@@ -38,8 +40,10 @@ def ratios_and_targets(results: dict[str, Any], smoke: bool) -> tuple[dict[str, 
     values: dict[str, tuple[float | None, str | None]] = {}
     values["ort_vs_torch_tiny"] = (_get(results, "stages", "configs", "tiny", "per_frame", "speedup"), "tiny")
     values["ort_vs_torch_official"] = (_get(results, "stages", "configs", "official", "per_frame", "speedup"), "official")
-    values["stateful_vs_stateless_warp"] = (_get(results, "stateful", "headline", "warp"), "tiny")
-    values["stateful_vs_stateless_project"] = (_get(results, "stateful", "headline", "project"), "tiny")
+    stateful_config = _get(results, "stateful", "headline_config") or "tiny"
+    for mode in ("warp", "project"):
+        values[f"stateful_vs_stateless_{mode}"] = (_get(results, "stateful", "headline", mode), stateful_config)
+        values[f"stateful_vs_stateless_{mode}_tiny"] = (_get(results, "stateful", "by_config", "tiny", mode), "tiny")
     values["service_overhead_pct"] = (_get(results, "overhead", "headline", "overhead_pct"), _get(results, "overhead", "headline_config") or "tiny")
     values["service_overhead_pct_tiny"] = (_get(results, "overhead", "headlines", "tiny", "overhead_pct"), "tiny")
     roof = _get(results, "roofline", "headline") or {}
@@ -58,10 +62,46 @@ def ratios_and_targets(results: dict[str, Any], smoke: bool) -> tuple[dict[str, 
             note = f"measured on {config}; the target is for official"
         if key == "int8_speedup" and prec.get("accuracy"):
             note = prec["accuracy"]
+        why = _why(key, config, results) if verdict is False else None
+        if why:
+            note = (note + "; " if note else "") + why
         if smoke and value is not None:
             note = (note + "; " if note else "") + "smoke run: one repetition, not a measurement"
         targets[key] = {"target": f"{op} {threshold:g}", "value": ratios[key], "pass": verdict, "config": config, "what": text, "note": note}
     return ratios, targets
+
+
+def _why(key: str, config: str | None, results: dict[str, Any]) -> str | None:
+    """What bounds a missed target, from the sections' own numbers (None when they did not run)."""
+    if key.startswith("ort_vs_torch"):
+        image = _get(results, "roofline", "configs", config, "stages", "image_stage") or {}
+        parts = []
+        if image.get("torch_pct_of_peak") is not None and image.get("fp32_speedup_bound_vs_torch") is not None:
+            parts.append(f"PyTorch already runs the image stage at {image['torch_pct_of_peak']:.0f} % of the fp32 peak "
+                         f"(onnxruntime {image['pct_of_peak']:.0f} %): fp32 bound {image['fp32_speedup_bound_vs_torch']:.2f}x there")
+        rows = {r["variant"]: r for r in _get(results, "precision", "configs", config, "rows") or []}
+        int8, torch_fp32 = rows.get("int8 (image + bev)", {}), rows.get("PyTorch fp32", {})
+        if int8.get("per_frame") and torch_fp32.get("per_frame"):
+            parts.append(f"onnxruntime int8 is {torch_fp32['per_frame']['median_ms'] / int8['per_frame']['median_ms']:.2f}x "
+                         "PyTorch fp32 per frame (section 6)")
+        return "; ".join(parts) or None
+    if key.startswith("stateful_vs_stateless"):
+        mode = "warp" if "_warp" in key else "project"
+        row = next((r for r in _get(results, "stateful", "rows") or [] if r["config"] == config and r["temporal_mode"] == mode), None)
+        if row is None:
+            return None
+        bounds = [f"FLOP bound {row['flop_bound']:.2f}x"]
+        if row.get("time_bound"):
+            bounds.append(f"time bound {row['time_bound']:.2f}x (section 2)")
+        return ", ".join(bounds)
+    if key.startswith("service_overhead"):
+        head = _get(results, "overhead", "headlines", config) or {}
+        if head.get("overhead_ms") is None:
+            return None
+        floor = _get(results, "overhead", "http_floor_ms")
+        return (f"{head['overhead_ms']:.1f} ms per request, about fixed, on {head['model_ms']:.1f} ms of model time"
+                + (f"; an empty HTTP round trip alone is {floor:.1f} ms" if floor else ""))
+    return None
 
 
 # --------------------------------------------------------------------------- formatting

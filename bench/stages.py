@@ -41,8 +41,8 @@ def run_stages(ctx) -> dict[str, Any]:
             f = feeds[graph]
             batch = int(next(iter(f.values())).shape[0])
             ctx.log(f"{bm.name} {graph}: onnxruntime vs PyTorch (batch {batch})")
-            t_ort = ctx.measure(lambda: ort_run(graph, **f))
-            t_torch = ctx.measure(lambda: torch_run(graph, **f))
+            timed = ctx.measure_side_by_side({"ort": lambda: ort_run(graph, **f), "torch": lambda: torch_run(graph, **f)})
+            t_ort, t_torch = timed["ort"], timed["torch"]
             ctx.stage_timings[bm.name][graph], ctx.torch_stage_timings[bm.name][graph] = t_ort, t_torch
             rows.append({
                 "stage": graph,
@@ -53,8 +53,8 @@ def run_stages(ctx) -> dict[str, Any]:
                 "max_abs_diff": _max_diff(ort_run(graph, **f), torch_run(graph, **f)),
             })
         ctx.log(f"{bm.name} per frame ({work.mode})")
-        t_ort = ctx.measure(lambda: stateful_step(ort_run, work))
-        t_torch = ctx.measure(lambda: stateful_step(torch_run, work))
+        timed = ctx.measure_side_by_side({"ort": lambda: stateful_step(ort_run, work), "torch": lambda: stateful_step(torch_run, work)})
+        t_ort, t_torch = timed["ort"], timed["torch"]
         traj = _max_diff(stateful_step(ort_run, work), stateful_step(torch_run, work))
         out["configs"][config] = {
             "model": bm.name,
@@ -82,10 +82,12 @@ def _one_thread(ctx, bm, work) -> dict[str, Any]:
     torch.set_num_threads(1)
     try:
         torch_run = torch_runner(bm)
-        t_torch = ctx.measure(lambda: stateful_step(torch_run, work))
+        timed = ctx.measure_side_by_side(
+            {"ort": lambda: stateful_step(runtime.run, work), "torch": lambda: stateful_step(torch_run, work)}
+        )
     finally:
         torch.set_num_threads(previous)
-    t_ort = ctx.measure(lambda: stateful_step(runtime.run, work))
+    t_ort, t_torch = timed["ort"], timed["torch"]
     return {"onnxruntime": t_ort.to_dict(), "torch": t_torch.to_dict(), "speedup": ratio(t_torch.median_ms, t_ort.median_ms)}
 
 
@@ -114,7 +116,8 @@ def markdown_stages(result: dict[str, Any]) -> list[str]:
             lines.append(f"| {config} | per frame, 1 thread each | 1 | {fmt_ms(one['onnxruntime'])} | {fmt_ms(one['torch'])} "
                          f"| {fmt_x(one['speedup'])} | |")
     lines.append("")
-    lines.append("Times are medians (min-max spread in the JSON); max abs diff is onnxruntime vs PyTorch on the stage's output.")
+    lines.append("Times are medians of calls taken in alternating rounds (onnxruntime, PyTorch, ...; spread and count in "
+                 "the JSON); max abs diff is onnxruntime vs PyTorch on the stage's output.")
     return lines
 
 

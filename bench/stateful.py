@@ -4,9 +4,10 @@ Stateful = ``service.engine.Engine.run_batch`` on one new frame whose k history
 slots hold the :class:`service.engine.CachedFrame` s the engine itself produced for
 the previous frames (the real service path, its numpy glue included). Stateless =
 ``export.pipeline.plan_offline`` on the same k + 1 frames (what the released code
-does at test time). Same onnxruntime sessions, same threads. The headline uses the
-tiny config in both temporal modes; official in both modes are extra rows (its
-released mode is project; warp is the same network with the BEV warped instead).
+does at test time). Same onnxruntime sessions, same threads, the three timed in
+alternating rounds. Both configs in both temporal modes (official's released mode
+is project; warp is the same network with the BEV warped instead); the headline
+ratios are official's where it ran, tiny's beside them.
 """
 
 from __future__ import annotations
@@ -57,9 +58,12 @@ def _measure_mode(ctx, name: str) -> dict[str, Any]:
     engine = Engine(runtime, max_batch_size=1)
     job = engine_job(engine, work, bm.cfg.history_spacing_s)
     ctx.log(f"{name}: stateful (engine) vs stateless (plan_offline)")
-    stateful = ctx.measure(lambda: engine.run_batch([job]))
-    graphs_only = ctx.measure(lambda: stateful_step(runtime.run, work))
-    stateless = ctx.measure(lambda: stateless_step(runtime.run, work))
+    timed = ctx.measure_side_by_side({
+        "stateful": lambda: engine.run_batch([job]),
+        "graphs_only": lambda: stateful_step(runtime.run, work),
+        "stateless": lambda: stateless_step(runtime.run, work),
+    })
+    stateful, graphs_only, stateless = timed["stateful"], timed["graphs_only"], timed["stateless"]
     t = work.num_frames
     image, bev, head = (ctx.flops(name, g).total for g in ("image_stage", "bev_stage", "head"))
     flop_stateful = image + (bev if work.mode == "warp" else t * bev) + head
@@ -68,9 +72,17 @@ def _measure_mode(ctx, name: str) -> dict[str, Any]:
         "stateful": f"image x1, bev x{1 if work.mode == 'warp' else t} (one batch), head x1",
         "stateless": f"image x{t}, bev x{t} (batched), head x1",
     }
+    stages = ctx.stage_timings.get(name)  # section 1's onnxruntime stage times at the stateful feeds, if it ran
+    time_bound = None
+    if stages:
+        i, b, h = (stages[g].median_ms for g in ("image_stage", "bev_stage", "head"))
+        # the stateless path as T stateful image (+ bev in warp mode) calls and one head; project: bev is already T frames
+        time_bound = ratio(t * i + (t * b if work.mode == "warp" else b) + h, i + b + h)
     return {
         "model": name,
         "config": bm.cfg.name,
+        "time_bound": time_bound,
+        "head_share": ratio(stages["head"].median_ms, sum(stages[g].median_ms for g in stages)) if stages else None,
         "temporal_mode": work.mode,
         "num_frames": t,
         "stateful_engine": stateful.to_dict(),
@@ -92,8 +104,13 @@ def run_stateful(ctx) -> dict[str, Any]:
         bm = ctx.model(config, mode)
         ctx.release_runtimes()  # only this model's sessions alive while it is timed
         rows.append(_measure_mode(ctx, bm.name))
-    headline = {r["temporal_mode"]: r["speedup"] for r in rows if r["config"] == "tiny"}
-    return {"threads": ctx.threads, "rows": rows, "headline": headline}
+    by_config: dict[str, dict[str, float]] = {}
+    for r in rows:
+        by_config.setdefault(r["config"], {})[r["temporal_mode"]] = r["speedup"]
+    # the target's numbers: the released network where it was measured, tiny beside it
+    headline_config = "official" if "official" in by_config else "tiny"
+    return {"threads": ctx.threads, "rows": rows, "headline": by_config[headline_config],
+            "headline_config": headline_config, "by_config": by_config}
 
 
 def markdown_stateful(result: dict[str, Any]) -> list[str]:
@@ -102,13 +119,13 @@ def markdown_stateful(result: dict[str, Any]) -> list[str]:
         "stateless = `plan_offline` over all k + 1 frames (the released test-time behaviour). onnxruntime, "
         f"{result['threads']} threads.",
         "",
-        "| config | mode | stateful ms | (graphs only) | stateless ms | **speedup** | FLOP bound | GFLOP stateful / stateless | stateful runs | stateless runs |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| config | mode | stateful ms | (graphs only) | stateless ms | **speedup** | FLOP bound | time bound | GFLOP stateful / stateless | stateful runs | stateless runs |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['config']} | {r['temporal_mode']} | {fmt_ms(r['stateful_engine'])} | {fmt_ms(r['stateful_graphs_only'])} "
-            f"| {fmt_ms(r['stateless'])} | **{fmt_x(r['speedup'])}** | {fmt_x(r['flop_bound'])} "
+            f"| {fmt_ms(r['stateless'])} | **{fmt_x(r['speedup'])}** | {fmt_x(r['flop_bound'])} | {fmt_x(r.get('time_bound'))} "
             f"| {r['gflop_stateful']:.2f} / {r['gflop_stateless']:.2f} | {r['calls']['stateful']} | {r['calls']['stateless']} |"
         )
     lines += [
@@ -118,5 +135,16 @@ def markdown_stateful(result: dict[str, Any]) -> list[str]:
         "every history frame is re-projected into the current ego frame, so its whole bev stage (view transform and BEV "
         "encoder) runs again on every frame; no exact cache can avoid that, and where the FLOP bound is below 1.8x the "
         "project-mode target cannot be met by caching. Warp mode caches the encoded BEV and pays the bev stage once.",
+        "",
+        "Time bound = the same ratio from section 1's measured stage times (stateless as T stateful-sized image and bev "
+        "calls plus one head; shown where section 1 timed the model's stages). It is lower than the FLOP bound where the "
+        "head, which both paths run once, takes more time than its FLOPs say: its many small ops run far below peak "
+        "(section 5).",
     ]
+    for r in result["rows"]:
+        if r.get("head_share") is not None and r["temporal_mode"] == "warp":
+            lines.append("")
+            lines.append(f"{r['config']} ({r['temporal_mode']}): the head is {100 * r['head_share']:.0f} % of a stateful frame's "
+                         f"graph time and the stateless path runs it once too, so at these stage times caching gains at most "
+                         f"{fmt_x(r['time_bound'])}.")
     return lines

@@ -45,6 +45,8 @@ class BenchOptions:
         repeats: timed calls per measurement (median reported); warm-up excluded.
         warmup: untimed calls before each measurement.
         budget_s: a measurement stops early after this long (at least 3 samples).
+        min_time_s: side-by-side measurements keep alternating at least this long, so
+            that fast calls get many samples (``BenchContext.measure_side_by_side``).
         cache_dir: exports, quantised graphs and synthetic data are kept here.
         sections: which sections to run (``SECTIONS`` keys).
         tiny_checkpoint: weights of the tiny model (None: seeded random init).
@@ -58,6 +60,7 @@ class BenchOptions:
     repeats: int = 10
     warmup: int = 2
     budget_s: float = 20.0
+    min_time_s: float = 3.0
     cache_dir: Path = Path("artifacts/bench")
     sections: tuple[str, ...] = tuple(SECTIONS)
     tiny_checkpoint: Path | None = None
@@ -67,7 +70,7 @@ class BenchOptions:
     @classmethod
     def create(cls, smoke: bool, threads: int, repeats: int | None = None, **kwargs: Any) -> "BenchOptions":
         if smoke:
-            return cls(smoke=True, threads=threads, repeats=repeats or 1, warmup=1, budget_s=5.0, **kwargs)
+            return cls(smoke=True, threads=threads, repeats=repeats or 1, warmup=1, budget_s=5.0, min_time_s=0.0, **kwargs)
         return cls(smoke=False, threads=threads, repeats=repeats or 10, warmup=2, **kwargs)
 
     def to_dict(self) -> dict[str, Any]:
@@ -115,6 +118,32 @@ class BenchContext:
                 break
             samples.append(measure(fn, 1, 0).median_ms)
         return Timing.from_samples(samples)
+
+    def measure_side_by_side(self, fns: dict[str, Callable[[], Any]]) -> dict[str, Timing]:
+        """Timings of several functions taken in alternating rounds (one call of each per round,
+        the order rotating), so that a burst of load from elsewhere hits all of them alike.
+
+        Runs at least ``repeats`` rounds and, past those, until ``min_time_s`` has passed;
+        stops early once ``budget_s`` per function is spent (with at least 3 rounds).
+        """
+        names = list(fns)
+        for name in names:
+            for _ in range(self.options.warmup):
+                fns[name]()
+        samples: dict[str, list[float]] = {name: [] for name in names}
+        start = time.perf_counter()
+        rounds = 0
+        while True:
+            elapsed = time.perf_counter() - start
+            if rounds >= max(1, self.options.repeats) and elapsed >= self.options.min_time_s:
+                break
+            if rounds >= 3 and elapsed > self.options.budget_s * len(names):
+                break
+            shift = rounds % len(names)
+            for name in names[shift:] + names[:shift]:
+                samples[name].append(measure(fns[name], 1, 0).median_ms)
+            rounds += 1
+        return {name: Timing.from_samples(values) for name, values in samples.items()}
 
     # ------------------------------------------------------------------ shared resources
 

@@ -29,6 +29,19 @@ def test_every_ratio_key_and_verdict():
     assert targets["int8_speedup"]["note"].startswith("max waypoint diff")
 
 
+def test_a_missed_target_says_what_bounds_it():
+    results = _results(warp=2.0)
+    results["stateful"].update(
+        headline_config="tiny",
+        by_config={"tiny": {"warp": 2.0, "project": 1.9}},
+        rows=[{"config": "tiny", "temporal_mode": "warp", "flop_bound": 2.77, "time_bound": 2.31}],
+    )
+    ratios, targets = ratios_and_targets(results, smoke=False)
+    assert ratios["stateful_vs_stateless_warp_tiny"] == 2.0 and targets["stateful_vs_stateless_warp_tiny"]["pass"] is False
+    assert targets["stateful_vs_stateless_warp"]["note"] == "FLOP bound 2.77x, time bound 2.31x (section 2)"
+    assert targets["stateful_vs_stateless_project"]["note"] is None  # passed: nothing to explain
+
+
 def test_smoke_values_are_flagged():
     _, targets = ratios_and_targets(_results(), smoke=True)
     assert all("smoke" in (t["note"] or "") for t in targets.values() if t["value"] is not None)
