@@ -80,7 +80,8 @@ def _why(key: str, config: str | None, results: dict[str, Any]) -> str | None:
             parts.append(f"PyTorch already runs the image stage at {image['torch_pct_of_peak']:.0f} % of the fp32 peak "
                          f"(onnxruntime {image['pct_of_peak']:.0f} %): fp32 bound {image['fp32_speedup_bound_vs_torch']:.2f}x there")
         rows = {r["variant"]: r for r in _get(results, "precision", "configs", config, "rows") or []}
-        int8, torch_fp32 = rows.get("int8 (image + bev)", {}), rows.get("PyTorch fp32", {})
+        int8_variant = _get(results, "precision", "headline", "variant")
+        int8, torch_fp32 = rows.get(int8_variant, {}), rows.get("PyTorch fp32", {})
         if int8.get("per_frame") and torch_fp32.get("per_frame"):
             parts.append(f"onnxruntime int8 is {torch_fp32['per_frame']['median_ms'] / int8['per_frame']['median_ms']:.2f}x "
                          "PyTorch fp32 per frame (section 6)")

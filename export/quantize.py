@@ -39,10 +39,10 @@ import numpy as np
 
 from export.manifest import GRAPH_NAMES, Manifest, sha256_file
 from export.pipeline import RunGraph, plan_offline
+from model.evaluate import INPUT_KEYS  # numpy-only at import
 
 QUANT_OPS = ("Conv",)
 RECIPE = "static QDQ, per-channel int8 weights, uint8 activations, MinMax ranges"
-INPUT_KEYS = ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran", "ego_to_global", "can_bus", "command")
 Log = Callable[[str], None]
 
 

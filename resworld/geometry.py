@@ -152,7 +152,7 @@ def check_rigid(t: np.ndarray, tol: float = 1e-3) -> str | None:
         return f"must be 4x4, got shape {tuple(t.shape)}"
     if not np.all(np.isfinite(t)):
         return "has non-finite values"
-    # max |difference| rather than np.allclose: the same test at a tenth of the cost (runs per camera per frame)
+    # max |difference| rather than np.allclose: the same test at a quarter of the cost (11 vs 43 us; runs per camera per frame)
     if np.abs(t[3] - _LAST_ROW).max() > tol:
         return "last row must be [0, 0, 0, 1]"
     rot = t[:3, :3]
