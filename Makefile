@@ -8,7 +8,7 @@ WEIGHTS ?= weights/tiny.safetensors
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: venv test test-slow test-all serve export bench clean
+.PHONY: venv test test-all serve export bench clean
 
 venv: $(VENV)/.installed
 
@@ -19,11 +19,8 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-test: venv
+test: venv system-deps
 	$(PY) -m pytest -q -m "not slow"
-
-test-slow: venv
-	$(PY) -m pytest -q -m slow
 
 test-all: venv
 	$(PY) -m pytest -q
@@ -42,8 +39,50 @@ $(MODEL_DIR)/manifest.json: $(VENV)/.installed $(wildcard $(WEIGHTS)) $(wildcard
 serve: export
 	$(VENV)/bin/resworld serve --model-dir $(MODEL_DIR) --host $(HOST) --port $(PORT)
 
+# Store (redis-server), $(REPLICAS) replicas and the nginx session router on $(HOST):$(PORT) (docs/deploy.md).
+REPLICAS ?= 2
+.PHONY: fleet system-deps
+fleet: export system-deps
+	$(VENV)/bin/resworld fleet --model-dir $(MODEL_DIR) --replicas $(REPLICAS) --host $(HOST) --port $(PORT) --state-file artifacts/fleet.json
+
+# nginx and redis-server (Debian packages) run the fleet and its tests, chromium the viewer tests; installed only when missing.
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+system-deps:
+	@if ! { command -v nginx || test -x /usr/sbin/nginx; } >/dev/null 2>&1 || ! command -v redis-server >/dev/null 2>&1; then \
+	  echo "installing nginx and redis-server: apt-get update && apt-get install -y nginx redis-server"; \
+	  $(SUDO) apt-get update && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y nginx redis-server; \
+	fi
+	@if [ ! -x /usr/bin/chromium ]; then \
+	  echo "installing chromium (the viewer's browser tests): apt-get update && apt-get install -y chromium"; \
+	  $(SUDO) apt-get update && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y chromium; \
+	fi
+
+# The service on the shipped model, synthetic scenes streamed to it live, the viewer URL printed (Ctrl-C stops).
+.PHONY: demo
+demo: export
+	$(VENV)/bin/resworld demo --model-dir $(MODEL_DIR) --port $(PORT)
+
 bench: venv
-	$(VENV)/bin/resworld bench --json docs/benchmarks.json
+	$(VENV)/bin/resworld bench --write-docs
+
+# The store write-through, failover and 1-vs-2-replica measurements: docs/FLEET.md + docs/fleet.json.
+.PHONY: bench-fleet
+bench-fleet: export system-deps
+	$(PY) -m bench.fleet --model-dir $(MODEL_DIR)
+
+# Soak (closed loop, SOAK_SESSIONS for SOAK_S) then open-loop overload (OVERLOAD x capacity
+# for OVERLOAD_S) on a server it starts itself: docs/SOAK.md + docs/soak.json.
+# A quick check: make soak SOAK_S=20 OVERLOAD_S=10 SOAK_MD=/tmp/soak.md SOAK_JSON=/tmp/soak.json
+SOAK_SESSIONS ?= 16
+SOAK_S ?= 600
+OVERLOAD ?= 4
+OVERLOAD_S ?= 60
+SOAK_MD ?= docs/SOAK.md
+SOAK_JSON ?= docs/soak.json
+.PHONY: soak
+soak: export
+	$(PY) -m bench.soak --model-dir $(MODEL_DIR) --sessions $(SOAK_SESSIONS) --soak-s $(SOAK_S) \
+	  --overload $(OVERLOAD) --overload-s $(OVERLOAD_S) --markdown $(SOAK_MD) --json $(SOAK_JSON)
 
 clean:
 	rm -rf artifacts .pytest_cache

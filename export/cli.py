@@ -67,10 +67,10 @@ def run(args: argparse.Namespace) -> int:
             return _fail(2, str(exc))
         if cfg.name != args.config:
             return _fail(2, f"--config {args.config} but {args.checkpoint} holds a {cfg.name!r} model")
-        source, trained, weights_sha = f"checkpoint {args.checkpoint.name}", True, sha256_file(args.checkpoint)
+        source, trained, file_sha = f"checkpoint {args.checkpoint.name}", True, sha256_file(args.checkpoint)
     else:
         cfg, model = get_config(args.config), None
-        source, trained, weights_sha = f"random-init seed {args.seed}", False, None
+        source, trained, file_sha = f"random-init seed {args.seed}", False, None
 
     if args.temporal_mode and args.temporal_mode != cfg.flags.temporal_mode:
         if model is not None:
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
             deform_op=args.deform_op,
             weights_source=source,
             trained=trained,
-            weights_sha256=weights_sha,
+            weights_file_sha256=file_sha,
             with_bev_future=args.with_bev_future,
             exporter=args.exporter,
         )

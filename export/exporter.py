@@ -33,8 +33,9 @@ from torch import nn
 
 import resworld
 from export import custom_ops, patches, specs
-from export.manifest import GRAPH_NAMES, MANIFEST_NAME, GraphSpec, Manifest, TensorSpec, sha256_file
+from export.manifest import GRAPH_NAMES, MANIFEST_NAME, GraphSpec, Manifest, TensorSpec, conventions_for, sha256_file
 from export.pipeline import offline_inputs, plan_offline
+from export.rewrites import REWRITES, rewrite_model
 from export.validate import GraphExportError, ParityError, check_signature, compare_outputs, merge_errors
 from model.checkpoint import state_dict_sha256
 from model.config import ResWorldConfig
@@ -167,8 +168,10 @@ def export_graph(
     deform_op: str,
     exporter: str = "dynamo",
     seed: int = 0,
-) -> onnx.ModelProto:
-    """Export ``module`` (already patched by the caller) to ``path`` per ``spec``; return the checked model."""
+    rewrites: tuple[str, ...] = (),
+) -> tuple[onnx.ModelProto, dict[str, int]]:
+    """Export ``module`` (already patched by the caller) to ``path`` per ``spec``, then apply the exact
+    ``rewrites`` (``export/rewrites.py``); return the checked model and how many patterns each replaced."""
     feeds = spec.make_inputs(TRACE_BATCH, np.random.default_rng(seed))
     args = _to_torch(feeds)
     if deform_op == "custom":
@@ -178,14 +181,16 @@ def export_graph(
     except Exception as exc:  # torch's exporters raise many untyped errors
         raise GraphExportError(f"{spec.name}: torch.onnx.export ({exporter}, opset {opset}) failed: {exc}") from exc
     model = onnx.load(str(path))
-    if _strip_node_metadata(model):
+    changed = _strip_node_metadata(model)
+    applied = rewrite_model(model, rewrites) if rewrites else {}
+    if changed or any(applied.values()):
         onnx.save_model(model, str(path))
     try:
         onnx.checker.check_model(model, full_check=True)
     except onnx.checker.ValidationError as exc:
         raise GraphExportError(f"{spec.name}: onnx.checker rejects {path.name}: {exc}") from exc
     check_signature(spec, model)
-    return model
+    return model, applied
 
 
 def _run_exporter(module, args, spec, path, opset, deform_op, exporter) -> None:
@@ -334,11 +339,12 @@ def export_model(
     deform_op: str = "gridsample",
     weights_source: str = "random-init seed 0",
     trained: bool = False,
-    weights_sha256: str | None = None,
+    weights_file_sha256: str | None = None,
     *,
     with_bev_future: bool = False,
     exporter: str = "auto",
     model_version: str | None = None,
+    rewrites: tuple[str, ...] = tuple(REWRITES),
     validate: bool = True,
     log: Callable[[str], None] | None = print,
 ) -> Manifest:
@@ -354,12 +360,16 @@ def export_model(
         opset: default-domain opset (``gridsample``/``custom`` need >= 16).
         deform_op: ``gridsample`` | ``custom`` | ``decomposed`` (``export/patches.py``).
         weights_source, trained: recorded in the manifest.
-        weights_sha256: hash of the checkpoint file; None: ``model.checkpoint.state_dict_sha256``
-            (every tensor's key, dtype and bytes in sorted key order).
+        weights_file_sha256: sha256 of the checkpoint file the model was loaded from (None:
+            no file, e.g. a random init). The manifest's ``state_dict_sha256`` is always
+            computed here (``model.checkpoint.state_dict_sha256``).
         with_bev_future: also output ``bev_future`` from the head.
         exporter: ``auto`` (dynamo for opset >= 18, TorchScript below), ``dynamo``
             or ``torchscript``; the manifest records the one used.
         model_version: defaults to ``<package version>+<weights hash[:12]>``.
+        rewrites: exact graph rewrites applied after export (``export/rewrites.py``; all by
+            default); the validation below checks the rewritten graphs, and the manifest's
+            ``rewrites`` records what each graph got.
         validate: run the onnxruntime-vs-PyTorch checks (always on from the CLI); off,
             the manifest's parity says ``{"validated": false}``.
         log: progress lines (None: quiet).
@@ -382,7 +392,7 @@ def export_model(
     elif model.cfg != cfg:
         raise ValueError("model.cfg differs from cfg; pass the config the model was built with")
     model.eval()
-    weights_sha256 = weights_sha256 or state_dict_sha256(model.state_dict())
+    weights_hash = state_dict_sha256(model.state_dict())
     graph_specs = specs.graph_specs(cfg, with_bev_future)
 
     graphs: dict[str, GraphSpec] = {}
@@ -390,12 +400,13 @@ def export_model(
     if validate:
         parity.update(batches=list(VALIDATION_BATCHES), graphs={})
     files = {name: f"{name}.onnx" for name in GRAPH_NAMES}
+    applied: dict[str, dict[str, int]] = {}
     for name in GRAPH_NAMES:
         spec, path = graph_specs[name], out_dir / files[name]
         module = stage_module(model, spec)
         start = time.perf_counter()
         with patches.export_patches(deform_op):
-            export_graph(module, spec, path, opset, deform_op, exporter, seed)
+            _, applied[name] = export_graph(module, spec, path, opset, deform_op, exporter, seed, rewrites)
         say(f"{name}: exported with {exporter} opset {opset} deform-op {deform_op} in {time.perf_counter() - start:.1f} s "
             f"({path.stat().st_size / 2**20:.1f} MiB)")
         if validate:
@@ -418,7 +429,7 @@ def export_model(
     ic = cfg.image
     manifest = Manifest(
         model_name=f"resworld-{cfg.name}",
-        model_version=model_version or f"{resworld.__version__}+{weights_sha256[:12]}",
+        model_version=model_version or f"{resworld.__version__}+{weights_hash[:12]}",
         config=json.loads(cfg.to_json()),
         temporal_mode=cfg.flags.temporal_mode,
         num_frames=cfg.num_frames,
@@ -432,13 +443,16 @@ def export_model(
         graphs=graphs,
         opset=opset,
         deform_op=deform_op,
-        weights_sha256=weights_sha256,
+        state_dict_sha256=weights_hash,
+        weights_file_sha256=weights_file_sha256,
         weights_source=weights_source,
         trained=trained,
         custom_ops=custom_ops.manifest_entry() if deform_op == "custom" else None,
         parity=parity,
         versions=_versions(deform_op),
         exporter=exporter,
+        conventions=conventions_for(cfg.to_dict()),
+        rewrites=applied,
     )
     manifest.save(out_dir)
     say(f"wrote {out_dir / MANIFEST_NAME} (model {manifest.model_name} {manifest.model_version}, hash {manifest.model_hash})")

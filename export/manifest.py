@@ -33,6 +33,27 @@ CONVENTIONS = {
 }
 
 
+CAN_BUS_ROTATION_TEXT = {
+    "released": "can_bus[3:7] = [w, w, w, w]: the ego rotation quaternion's scalar part four times, logged sign (released pipeline)",
+    "quaternion": "can_bus[3:7] = ego rotation quaternion (w, x, y, z), w >= 0",
+}
+
+
+def can_bus_rotation_of(config: dict[str, Any]) -> str:
+    """The CAN-bus [3:7] convention a model config records; configs older than the field mean
+    ``quaternion`` (what every model trained before it saw)."""
+    rotation = config.get("can_bus_rotation", "quaternion")
+    if rotation not in CAN_BUS_ROTATION_TEXT:
+        raise ManifestError(f"config.can_bus_rotation must be one of {sorted(CAN_BUS_ROTATION_TEXT)}, got {rotation!r}")
+    return rotation
+
+
+def conventions_for(config: dict[str, Any]) -> dict[str, str]:
+    """:data:`CONVENTIONS` plus the model's own CAN-bus conventions."""
+    wrap = "wrapped into (-180, 180]" if config.get("can_bus_wrap_yaw", True) else "not wrapped (released)"
+    return {**CONVENTIONS, "can_bus_rotation": CAN_BUS_ROTATION_TEXT[can_bus_rotation_of(config)], "can_bus_yaw_difference": f"degrees, {wrap}"}
+
+
 class ManifestError(ValueError):
     """The model directory or its manifest is unusable."""
 
@@ -88,9 +109,13 @@ class Manifest:
     graphs: dict[str, GraphSpec]
     opset: int
     deform_op: str
-    weights_sha256: str
+    # sha256 over the weights themselves (``model.checkpoint.state_dict_sha256``: every tensor's key,
+    # dtype and bytes in sorted key order), whatever file or init they came from; always written by
+    # the exporter, None only in a manifest from before the field when its origin hash was a file's
+    state_dict_sha256: str | None
     weights_source: str
     trained: bool
+    weights_file_sha256: str | None = None  # sha256 of the checkpoint file exported; None: no file (random init)
     custom_ops: dict[str, Any] | None = None
     parity: dict[str, Any] = field(default_factory=dict)
     versions: dict[str, str] = field(default_factory=dict)
@@ -99,7 +124,14 @@ class Manifest:
     # graph name -> "fp32" | "int8" (``resworld quantize``); optional, fp32 everywhere when absent
     precision: dict[str, str] = field(default_factory=lambda: {name: "fp32" for name in GRAPH_NAMES})
     quantization: dict[str, Any] | None = None  # the int8 recipe and calibration data, when quantised
+    # graph name -> {rewrite name: patterns replaced} (``export/rewrites.py``); empty: none applied (older exports)
+    rewrites: dict[str, dict[str, int]] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
+
+    @property
+    def can_bus_rotation(self) -> str:
+        """``released`` or ``quaternion`` (``resworld.geometry.can_bus_row``); see :func:`can_bus_rotation_of`."""
+        return can_bus_rotation_of(self.config)
 
     @property
     def model_hash(self) -> str:
@@ -123,10 +155,12 @@ class Manifest:
             )
         try:
             graphs = {name: GraphSpec.from_dict(data["graphs"][name]) for name in GRAPH_NAMES}
-            fields = {k: v for k, v in data.items() if k != "graphs"}
-            return cls(graphs=graphs, **fields)
+            fields = _split_legacy_weights_hash({k: v for k, v in data.items() if k != "graphs"})
+            manifest = cls(graphs=graphs, **fields)
         except (KeyError, TypeError) as exc:
             raise ManifestError(f"manifest is missing or has a malformed field: {exc}") from exc
+        can_bus_rotation_of(manifest.config)  # an unknown convention fails at load, not per frame
+        return manifest
 
     @classmethod
     def load(cls, model_dir: str | Path, verify: bool = True) -> "Manifest":
@@ -155,6 +189,26 @@ class Manifest:
                     f"graph {name!r}: {graph.file} has sha256 {digest[:12]}..., manifest says {graph.sha256[:12]}...; "
                     "the file was changed after export"
                 )
+
+
+def _split_legacy_weights_hash(fields: dict[str, Any]) -> dict[str, Any]:
+    """Read the single ``weights_sha256`` of older manifests into the two fields that replace it.
+
+    ``resworld export`` wrote the checkpoint file's sha256 there for a ``--checkpoint``
+    export (``weights_source`` "checkpoint ...") and the state_dict hash for a random
+    init. (The benchmarks' cached exports wrote the state_dict hash for checkpoints
+    too; they compare ``state_dict_sha256``, find None and export again.)
+    """
+    if "weights_sha256" not in fields:
+        return fields
+    fields = dict(fields)
+    legacy = fields.pop("weights_sha256")
+    if str(fields.get("weights_source", "")).startswith("checkpoint "):
+        fields.setdefault("weights_file_sha256", legacy)
+        fields.setdefault("state_dict_sha256", None)
+    else:
+        fields.setdefault("state_dict_sha256", legacy)
+    return fields
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:

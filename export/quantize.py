@@ -3,7 +3,7 @@
     resworld quantize --model-dir artifacts/tiny --out artifacts/tiny-int8
     resworld quantize --model-dir artifacts/official --out artifacts/official-int8 --calibration-data data/synth-256x704
 
-Recipe (``RECIPE``): onnxruntime ``quantize_static``, QDQ format, per-channel int8
+Default recipe (``Recipe()``): onnxruntime ``quantize_static``, QDQ format, per-channel int8
 weights, uint8 activations, MinMax ranges, **convolutions only**, by default in the
 image and bev stages. The bev stage's MatMuls project BEV points into the cameras
 (metres and pixels) and the head's attention is small and sensitive, so both stay
@@ -24,6 +24,7 @@ Exit status: 0 on success; 1 when quantising fails; 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import shutil
 import subprocess
@@ -42,8 +43,50 @@ from export.pipeline import RunGraph, plan_offline
 from model.evaluate import INPUT_KEYS  # numpy-only at import
 
 QUANT_OPS = ("Conv",)
-RECIPE = "static QDQ, per-channel int8 weights, uint8 activations, MinMax ranges"
+QUANT_FORMATS = ("qdq", "qoperator")
+CALIBRATION_METHODS = ("minmax", "entropy", "percentile")
 Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How one graph is quantised (``quantize_graph``'s choices, recorded in the manifest).
+
+    Args:
+        quant_format: ``qdq`` (QuantizeLinear/DequantizeLinear pairs that onnxruntime
+            fuses into int8 kernels) or ``qoperator`` (QLinearConv nodes written out).
+        calibrate_method: how activation ranges come from the calibration inputs.
+        op_types: the op types that become int8.
+        exclude_nodes: node names kept fp32 (e.g. a sensitive first or last convolution).
+    """
+
+    quant_format: str = "qdq"
+    calibrate_method: str = "minmax"
+    op_types: tuple[str, ...] = QUANT_OPS
+    exclude_nodes: tuple[str, ...] = ()
+
+    def check(self) -> None:
+        if self.quant_format not in QUANT_FORMATS:
+            raise ValueError(f"quant_format must be one of {list(QUANT_FORMATS)}, got {self.quant_format!r}")
+        if self.calibrate_method not in CALIBRATION_METHODS:
+            raise ValueError(f"calibrate_method must be one of {list(CALIBRATION_METHODS)}, got {self.calibrate_method!r}")
+        if not self.op_types:
+            raise ValueError("op_types: at least one op type to quantise")
+
+    def describe(self) -> str:
+        fmt = "QDQ" if self.quant_format == "qdq" else "QOperator (QLinearConv)"
+        calib = {"minmax": "MinMax", "entropy": "entropy", "percentile": "percentile (99.999)"}[self.calibrate_method]
+        text = f"static {fmt}, per-channel int8 weights, uint8 activations, {calib} ranges, ops {'/'.join(self.op_types)}"
+        return text + (f", {len(self.exclude_nodes)} nodes kept fp32" if self.exclude_nodes else "")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"quant_format": self.quant_format, "calibrate_method": self.calibrate_method,
+                "op_types": list(self.op_types), "exclude_nodes": list(self.exclude_nodes)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Recipe":
+        return cls(d.get("quant_format", "qdq"), d.get("calibrate_method", "minmax"), tuple(d.get("op_types", QUANT_OPS)),
+                   tuple(d.get("exclude_nodes", ())))
 
 
 @dataclass(frozen=True)
@@ -65,8 +108,10 @@ class QuantizeOptions:
     frames_per_scene: int = 12
     seed: int = 11
     threads: int = 0
+    recipe: Recipe = Recipe()
 
     def check(self) -> None:
+        self.recipe.check()
         unknown = [g for g in self.graphs if g not in GRAPH_NAMES]
         if unknown or not self.graphs:
             raise ValueError(f"graphs must be a non-empty subset of {list(GRAPH_NAMES)}, got {list(self.graphs)}")
@@ -148,10 +193,13 @@ class _DropMessages(logging.Filter):
         return self.text not in record.getMessage()
 
 
-def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]], op_types: Sequence[str] = QUANT_OPS) -> None:
-    """Static QDQ quantisation of one graph (the exporter already folded BatchNorm into the convs,
-    so ``quant_pre_process`` adds nothing here but a 60 % higher peak memory on official)."""
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]], recipe: Recipe | None = None) -> None:
+    """Static quantisation of one graph by ``recipe`` (the exporter already folded BatchNorm into the
+    convs, so ``quant_pre_process`` adds nothing here but a 60 % higher peak memory on official)."""
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    recipe = recipe or Recipe()
+    recipe.check()
 
     class Reader(CalibrationDataReader):
         def __init__(self) -> None:
@@ -164,23 +212,27 @@ def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]], op_
     quiet = _DropMessages("pre-processing before quantization")  # the quantiser's advice, answered above
     root.addFilter(quiet)
     try:
+        method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
+                  "percentile": CalibrationMethod.Percentile}[recipe.calibrate_method]
         quantize_static(
             str(src), str(dst), Reader(),
-            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(op_types), per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            quant_format=QuantFormat.QDQ if recipe.quant_format == "qdq" else QuantFormat.QOperator,
+            op_types_to_quantize=list(recipe.op_types), per_channel=True, nodes_to_exclude=list(recipe.exclude_nodes),
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=method,
         )
     finally:
         root.removeFilter(quiet)
 
 
-def quantize_in_subprocess(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
+def quantize_in_subprocess(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]], recipe: Recipe | None = None) -> None:
     """:func:`quantize_graph` in a child process: calibrating official peaks at several GB, and
     all of it goes back to the system when the child exits."""
+    recipe = recipe or Recipe()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "feeds.npz"
         np.savez(path, **{f"{i}:{name}": value for i, f in enumerate(feeds) for name, value in f.items()})
-        done = subprocess.run([sys.executable, "-m", "export.quantize", "_graph", str(src), str(dst), str(path)],
-                              capture_output=True, text=True)
+        done = subprocess.run([sys.executable, "-m", "export.quantize", "_graph", str(src), str(dst), str(path),
+                               json.dumps(recipe.to_dict())], capture_output=True, text=True)
         if done.returncode != 0:
             raise QuantizeError(f"quantising {src.name} failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}")
 
@@ -246,15 +298,15 @@ def quantize_model(
             dst = staging / source.graphs[graph].file
             if graph in options.graphs:
                 log(f"quantising {graph} on {len(recorded[graph])} calibration inputs")
-                quantize_in_subprocess(src, dst, recorded[graph])
+                quantize_in_subprocess(src, dst, recorded[graph], options.recipe)
             else:
                 shutil.copyfile(src, dst)
             manifest.graphs[graph].sha256 = sha256_file(dst)
         manifest.precision = {g: ("int8" if g in options.graphs else "fp32") for g in GRAPH_NAMES}
         manifest.model_version = f"{source.model_version}+int8"
         manifest.quantization = {
-            "recipe": RECIPE,
-            "op_types": list(QUANT_OPS),
+            "recipe": options.recipe.describe(),
+            **options.recipe.to_dict(),
             "graphs": list(options.graphs),
             "calibration": f"{data_source}: {len(calib)} samples of the train split",
             "source_model_hash": source.model_hash,
@@ -293,6 +345,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration-samples", type=int, default=defaults.calibration_samples)
     parser.add_argument("--held-out-samples", type=int, default=defaults.held_out_samples)
     parser.add_argument("--threads", type=int, default=defaults.threads, help="onnxruntime threads (0 = its default)")
+    parser.add_argument("--format", dest="quant_format", choices=QUANT_FORMATS, default=defaults.recipe.quant_format,
+                        help="qdq (default) or qoperator (QLinearConv nodes)")
+    parser.add_argument("--calibrate-method", choices=CALIBRATION_METHODS, default=defaults.recipe.calibrate_method,
+                        help="activation ranges from the calibration inputs (default %(default)s)")
+    parser.add_argument("--exclude-nodes", default="", help="comma-separated node names kept fp32")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -304,6 +361,8 @@ def run(args: argparse.Namespace) -> int:
             calibration_samples=args.calibration_samples,
             held_out_samples=args.held_out_samples,
             threads=args.threads,
+            recipe=Recipe(quant_format=args.quant_format, calibrate_method=args.calibrate_method,
+                          exclude_nodes=tuple(n.strip() for n in args.exclude_nodes.split(",") if n.strip())),
         )
         options.check()
     except ValueError as exc:
@@ -321,11 +380,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m export.quantize _graph SRC DST FEEDS.npz`` (the child of :func:`quantize_in_subprocess`)."""
-    if len(argv) != 4 or argv[0] != "_graph":
-        print("usage: python -m export.quantize _graph SRC DST FEEDS.npz (use `resworld quantize`)", file=sys.stderr)
+    """``python -m export.quantize _graph SRC DST FEEDS.npz RECIPE_JSON`` (the child of :func:`quantize_in_subprocess`)."""
+    if len(argv) != 5 or argv[0] != "_graph":
+        print("usage: python -m export.quantize _graph SRC DST FEEDS.npz RECIPE_JSON (use `resworld quantize`)", file=sys.stderr)
         return 2
-    quantize_graph(Path(argv[1]), Path(argv[2]), _load_feeds(Path(argv[3])))
+    quantize_graph(Path(argv[1]), Path(argv[2]), _load_feeds(Path(argv[3])), Recipe.from_dict(json.loads(argv[4])))
     return 0
 
 

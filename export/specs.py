@@ -27,14 +27,16 @@ Shape = tuple[int | str, ...]
 
 
 @dataclass(frozen=True)
-class InputSpec:
+class GraphInput:
+    """One input of an ONNX stage graph (``service.validation.InputSpec`` is what a client frame must look like)."""
+
     name: str
     dtype: str  # numpy dtype name
     shape: Shape  # BATCH marks the dynamic axis
 
 
 @dataclass(frozen=True)
-class OutputSpec:
+class GraphOutput:
     """One graph output and the parity it must keep against PyTorch.
 
     Passes when ``max|onnx - torch| <= atol + rtol * max|torch|`` (per output,
@@ -57,8 +59,8 @@ class GraphExportSpec:
     """Everything the generic exporter needs to know about one graph."""
 
     name: str
-    inputs: tuple[InputSpec, ...]
-    outputs: tuple[OutputSpec, ...]
+    inputs: tuple[GraphInput, ...]
+    outputs: tuple[GraphOutput, ...]
     make_inputs: Callable[[int, np.random.Generator], dict[str, np.ndarray]]
 
     @property
@@ -191,10 +193,11 @@ def head_inputs(cfg: Any, batch: int, rng: np.random.Generator) -> dict[str, np.
     t, e = cfg.num_frames, cfg.bev.embed_dims
     hb, wb = cfg.bev.head_size
     can_bus, frame_to_current = [], []
+    rotation = getattr(cfg, "can_bus_rotation", geometry.LEGACY_CAN_BUS_ROTATION)
     for _ in range(batch):
         poses = ego_poses(t, rng, cfg.history_spacing_s)
         status = rng.normal(0.0, 1.0, (t, geometry.EGO_STATUS_DIMS))
-        rows = np.stack([geometry.can_bus_row(p, s) for p, s in zip(poses, status)])
+        rows = np.stack([geometry.can_bus_row(p, s, rotation) for p, s in zip(poses, status)])
         can_bus.append(geometry.can_bus_matrix(rows, wrap_yaw=getattr(cfg, "can_bus_wrap_yaw", True)))
         frame_to_current.append(geometry.relative_pose(poses[0], poses))
     feeds = {
@@ -209,7 +212,7 @@ def head_inputs(cfg: Any, batch: int, rng: np.random.Generator) -> dict[str, np.
 
 # ---------------------------------------------------------------- the graphs
 
-# Tolerances (max abs error over the tensor, see OutputSpec). Trajectories: the
+# Tolerances (max abs error over the tensor, see GraphOutput). Trajectories: the
 # service invariant (1e-4 m). frustum and bev are float32 conv stacks whose error
 # grows with depth and magnitude; measured on tiny and official (docs/export.md)
 # they sit two orders of magnitude below these bounds.
@@ -226,14 +229,14 @@ def image_stage_spec(cfg: Any) -> GraphExportSpec:
     return GraphExportSpec(
         name="image_stage",
         inputs=(
-            InputSpec("images", "uint8", (BATCH, n, h, w, 3)),
-            InputSpec("intrinsics", "float32", (BATCH, n, 3, 3)),
-            InputSpec("cam_to_ego", "float32", (BATCH, n, 4, 4)),
-            InputSpec("post_rot", "float32", (BATCH, n, 3, 3)),
-            InputSpec("post_tran", "float32", (BATCH, n, 3)),
+            GraphInput("images", "uint8", (BATCH, n, h, w, 3)),
+            GraphInput("intrinsics", "float32", (BATCH, n, 3, 3)),
+            GraphInput("cam_to_ego", "float32", (BATCH, n, 4, 4)),
+            GraphInput("post_rot", "float32", (BATCH, n, 3, 3)),
+            GraphInput("post_tran", "float32", (BATCH, n, 3)),
         ),
         outputs=(
-            OutputSpec("frustum", "float32", (BATCH, n, ic.context_channels, ic.depth_bins, wf), FRUSTUM_ATOL, FRUSTUM_RTOL),
+            GraphOutput("frustum", "float32", (BATCH, n, ic.context_channels, ic.depth_bins, wf), FRUSTUM_ATOL, FRUSTUM_RTOL),
         ),
         make_inputs=lambda batch, rng: image_inputs(cfg, batch, rng),
     )
@@ -247,13 +250,13 @@ def bev_stage_spec(cfg: Any) -> GraphExportSpec:
     return GraphExportSpec(
         name="bev_stage",
         inputs=(
-            InputSpec("frustum", "float32", (BATCH, n, ic.context_channels, ic.depth_bins, wf)),
-            InputSpec("intrinsics", "float32", (BATCH, n, 3, 3)),
-            InputSpec("cam_to_target", "float32", (BATCH, n, 4, 4)),
-            InputSpec("post_rot", "float32", (BATCH, n, 3, 3)),
-            InputSpec("post_tran", "float32", (BATCH, n, 3)),
+            GraphInput("frustum", "float32", (BATCH, n, ic.context_channels, ic.depth_bins, wf)),
+            GraphInput("intrinsics", "float32", (BATCH, n, 3, 3)),
+            GraphInput("cam_to_target", "float32", (BATCH, n, 4, 4)),
+            GraphInput("post_rot", "float32", (BATCH, n, 3, 3)),
+            GraphInput("post_tran", "float32", (BATCH, n, 3)),
         ),
-        outputs=(OutputSpec("bev", "float32", (BATCH, cfg.bev.embed_dims, hb, wb), BEV_ATOL, BEV_RTOL),),
+        outputs=(GraphOutput("bev", "float32", (BATCH, cfg.bev.embed_dims, hb, wb), BEV_ATOL, BEV_RTOL),),
         make_inputs=lambda batch, rng: bev_inputs(cfg, batch, rng),
     )
 
@@ -263,19 +266,19 @@ def head_spec(cfg: Any, with_bev_future: bool = False) -> GraphExportSpec:
     hb, wb = cfg.bev.head_size
     hc = cfg.head
     inputs = [
-        InputSpec("bev", "float32", (BATCH, t, e, hb, wb)),
-        InputSpec("can_bus", "float32", (BATCH, t, hc.can_bus_dims)),
-        InputSpec("command", "int64", (BATCH,)),
+        GraphInput("bev", "float32", (BATCH, t, e, hb, wb)),
+        GraphInput("can_bus", "float32", (BATCH, t, hc.can_bus_dims)),
+        GraphInput("command", "int64", (BATCH,)),
     ]
     if cfg.flags.temporal_mode == "warp":
-        inputs.append(InputSpec("frame_to_current", "float32", (BATCH, t, 4, 4)))
+        inputs.append(GraphInput("frame_to_current", "float32", (BATCH, t, 4, 4)))
     traj = (BATCH, hc.num_modes, hc.fut_steps, 2)
     outputs = [
-        OutputSpec("prior_trajectory", "float32", traj, TRAJECTORY_ATOL),
-        OutputSpec("final_trajectory", "float32", traj, TRAJECTORY_ATOL),
+        GraphOutput("prior_trajectory", "float32", traj, TRAJECTORY_ATOL),
+        GraphOutput("final_trajectory", "float32", traj, TRAJECTORY_ATOL),
     ]
     if with_bev_future:
-        outputs.append(OutputSpec("bev_future", "float32", (BATCH, e, hb, wb), BEV_FUTURE_ATOL, BEV_FUTURE_RTOL))
+        outputs.append(GraphOutput("bev_future", "float32", (BATCH, e, hb, wb), BEV_FUTURE_ATOL, BEV_FUTURE_RTOL))
     return GraphExportSpec(
         name="head",
         inputs=tuple(inputs),

@@ -30,16 +30,16 @@ class GraphSignatureError(ExportError):
     """An ONNX graph's inputs or outputs differ from its spec."""
 
 
-class ValidationError(ExportError):
+class ParityError(ExportError):
     """onnxruntime and PyTorch disagree on an exported graph."""
 
 
-class ShapeMismatchError(ValidationError):
+class ShapeMismatchError(ParityError):
     """An onnxruntime output has another shape than the PyTorch output."""
 
 
-class ParityError(ValidationError):
-    """An onnxruntime output differs from PyTorch by more than its tolerance."""
+class ToleranceError(ParityError):
+    """An onnxruntime output differs from PyTorch by more than its tolerance, or is not finite."""
 
 
 def _value_info(value: Any) -> tuple[str, list[int | str]]:
@@ -95,7 +95,7 @@ def compare_outputs(
 
     Raises:
         ShapeMismatchError: an output's shape differs from PyTorch or from the spec.
-        ParityError: an output's ``max_abs`` exceeds its tolerance.
+        ToleranceError: an output is not finite or its ``max_abs`` exceeds its tolerance.
     """
     errors: dict[str, dict[str, float]] = {}
     for out in spec.outputs:
@@ -107,13 +107,13 @@ def compare_outputs(
                 f"PyTorch shape {ref.shape}, spec shape {want_shape}"
             )
         if not np.all(np.isfinite(got)) or not np.all(np.isfinite(ref)):
-            raise ParityError(f"{spec.name}.{out.name} (batch {batch}): non-finite values")
+            raise ToleranceError(f"{spec.name}.{out.name} (batch {batch}): non-finite values")
         scale = float(np.abs(ref).max()) if ref.size else 0.0
         max_abs = float(np.abs(got.astype(np.float64) - ref.astype(np.float64)).max()) if ref.size else 0.0
         tolerance = out.tolerance(scale)
         errors[out.name] = {"max_abs": max_abs, "max_rel": max_abs / scale if scale else 0.0, "tolerance": tolerance}
         if max_abs > tolerance:
-            raise ParityError(
+            raise ToleranceError(
                 f"{spec.name}.{out.name} (batch {batch}): max abs error {max_abs:.3g} exceeds the tolerance "
                 f"{tolerance:.3g} (atol {out.atol:g} + rtol {out.rtol:g} x max|ref| {scale:.3g})"
             )

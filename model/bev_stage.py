@@ -81,18 +81,59 @@ class FPNLSS(nn.Module):
         return x
 
 
-class BevStage(nn.Module):
-    """frustum (B, N, C, D, Wf) + calibration into a target frame -> bev (B, E, Hb, Wb)."""
+class BevGrid(nn.Module):
+    """The BEV cell centres ``points`` (rows, cols, 2), ego (x, y) in metres.
+
+    A constant (non-persistent buffer, no state_dict entry), as a module so that
+    ``.to()`` moves it with the model.
+    """
 
     def __init__(self, cfg: ResWorldConfig):
         super().__init__()
+        self.register_buffer("points", bev_grid_points(cfg, cfg.bev.rows, cfg.bev.cols), persistent=False)
+
+
+class BevStage(nn.Module):
+    """frustum (B, N, C, D, Wf) + calibration into a target frame -> bev (B, E, Hb, Wb).
+
+    The stage runs the modules it is given: :class:`model.network.ResWorld` passes
+    its own (released names), so its ``bev_stage`` is a view over the model's
+    weights; :meth:`build` makes a stage with new modules.
+
+    Args:
+        cfg: network config; ``cfg.bev`` sets the grid and channels.
+        pre_process_net: BasicBlocks at full grid resolution.
+        img_bev_encoder_backbone: the three-stage BEV ResNet.
+        img_bev_encoder_neck: FPN-LSS merge to the head's embedding.
+        grid: the BEV cell centres.
+    """
+
+    def __init__(
+        self,
+        cfg: ResWorldConfig,
+        pre_process_net: BevBlockStage,
+        img_bev_encoder_backbone: BevBlockStage,
+        img_bev_encoder_neck: FPNLSS,
+        grid: BevGrid,
+    ):
+        super().__init__()
         self.cfg = cfg
-        ic, bc = cfg.image, cfg.bev
-        c = ic.context_channels
-        self.pre_process_net = BevBlockStage(c, [c], [bc.pre_process_blocks], [1])
-        self.img_bev_encoder_backbone = BevBlockStage(c, list(bc.encoder_channels), [2, 2, 2], [2, 2, 2])
-        self.img_bev_encoder_neck = FPNLSS(bc.encoder_channels[0] + bc.encoder_channels[2], bc.embed_dims, bc.neck_mid_channels)
-        self.register_buffer("grid_points", bev_grid_points(cfg, bc.rows, bc.cols), persistent=False)
+        self.pre_process_net = pre_process_net
+        self.img_bev_encoder_backbone = img_bev_encoder_backbone
+        self.img_bev_encoder_neck = img_bev_encoder_neck
+        self.grid = grid
+
+    @classmethod
+    def build(cls, cfg: ResWorldConfig) -> "BevStage":
+        """A stage with freshly initialised modules."""
+        c, bc = cfg.image.context_channels, cfg.bev
+        return cls(
+            cfg,
+            BevBlockStage(c, [c], [bc.pre_process_blocks], [1]),
+            BevBlockStage(c, list(bc.encoder_channels), [2, 2, 2], [2, 2, 2]),
+            FPNLSS(bc.encoder_channels[0] + bc.encoder_channels[2], bc.embed_dims, bc.neck_mid_channels),
+            BevGrid(cfg),
+        )
 
     def sampling_grid(
         self, intrinsics: torch.Tensor, cam_to_target: torch.Tensor, post_rot: torch.Tensor, post_tran: torch.Tensor
@@ -100,8 +141,9 @@ class BevStage(nn.Module):
         """Normalised (column, depth) coordinates of every BEV point per camera, (B*N, rows, cols, 2)."""
         ic = self.cfg.image
         b, n = intrinsics.shape[:2]
-        rows, cols = self.grid_points.shape[:2]
-        pts = torch.cat([self.grid_points, torch.zeros_like(self.grid_points[..., :1])], -1).reshape(1, 1, -1, 3)
+        points = self.grid.points
+        rows, cols = points.shape[:2]
+        pts = torch.cat([points, torch.zeros_like(points[..., :1])], -1).reshape(1, 1, -1, 3)
         rot = cam_to_target[..., :3, :3]
         trans = cam_to_target[..., :3, 3]
         # camera coords: R^T (p - t); R is rigid, so R^-1 = R^T

@@ -1,4 +1,4 @@
-"""Small shared blocks of the head, named as in the released code.
+"""Small shared blocks of the stages, named as in the released code.
 
 Reference section 4.5 defines each primitive; parameter names follow section 2.7
 (``fc1``/``fc2``, ``mlp_reduce``/``mlp_expand``, mmcv transformer-layer keys
@@ -27,6 +27,22 @@ class Mlp(nn.Module):
         x = self.fc1(x)
         x = F.gelu(x) if self.gelu else F.relu(x)
         return self.fc2(x)
+
+
+class ConvModule(nn.Module):
+    """mmcv ConvModule without norm: ``<p>.conv`` (2-D, with bias), optional ReLU.
+
+    Used by the image neck (``img_neck.*_convs``) and the head's ``bev_fusion_conv``.
+    """
+
+    def __init__(self, cin: int, cout: int, kernel: int, padding: int = 0, relu: bool = False):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, kernel, padding=padding, bias=True)
+        self.relu = relu
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.conv(x)
+        return F.relu(x) if self.relu else x
 
 
 class SELayerMLP(nn.Module):

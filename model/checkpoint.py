@@ -104,10 +104,24 @@ def read_authors_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     return obj
 
 
+def released_input_conventions(cfg: ResWorldConfig) -> ResWorldConfig:
+    """``cfg`` with the input conventions a released checkpoint was trained on.
+
+    CAN-bus [3:7] = [w, w, w, w] with the logged sign, yaw difference not wrapped
+    (reference section 3.5). Everything else (sizes, flags) is the caller's config.
+    """
+    return cfg.replace(can_bus_rotation="released", can_bus_wrap_yaw=False)
+
+
 def convert_authors_checkpoint(
     src: str | Path, dst: str | Path, cfg: ResWorldConfig, allow_partial: bool = False
 ) -> ConversionReport:
-    """Convert an authors' checkpoint to ours; strict unless ``allow_partial``."""
+    """Convert an authors' checkpoint to ours; strict unless ``allow_partial``.
+
+    The written config records the released pipeline's CAN-bus conventions whatever
+    ``cfg`` says (:func:`released_input_conventions`): the weights were trained on them.
+    """
+    cfg = released_input_conventions(cfg)
     model = ResWorld(cfg)
     converted, report = checkpoint_filter_fn(read_authors_checkpoint(src), model)
     if not report.ok and not allow_partial:
@@ -154,13 +168,43 @@ def read_checkpoint(path: str | Path) -> tuple[ResWorldConfig, dict[str, torch.T
     return ResWorldConfig.from_json(meta["config"]), tensors, meta
 
 
+class CheckpointMismatchError(CheckpointError):
+    """A checkpoint's state_dict does not fit the model its config builds.
+
+    ``report`` holds every missing, unexpected and mis-shaped key; the message
+    lists them all, one per line.
+    """
+
+    def __init__(self, path: str | Path, report: ConversionReport):
+        self.report = report
+        super().__init__(f"{path}: state_dict does not fit the model:\n  " + "\n  ".join(report.lines()))
+
+
+def compare_state_dict(state_dict: dict[str, torch.Tensor], model: torch.nn.Module) -> ConversionReport:
+    """Every key of ``state_dict`` that ``model`` lacks, every model key it lacks, every shape that differs."""
+    target = model.state_dict()
+    report = ConversionReport()
+    report.missing = [k for k in target if k not in state_dict]
+    report.unexpected = [k for k in state_dict if k not in target]
+    report.mismatched = [
+        (k, tuple(v.shape), tuple(target[k].shape))
+        for k, v in state_dict.items()
+        if k in target and tuple(v.shape) != tuple(target[k].shape)
+    ]
+    return report
+
+
 def load_checkpoint(path: str | Path) -> tuple[ResWorldConfig, ResWorld]:
-    """Rebuild the model a checkpoint describes and load it strictly (eval mode)."""
+    """Rebuild the model a checkpoint describes and load it strictly (eval mode).
+
+    Raises:
+        CheckpointError: the file is not one of our checkpoints.
+        CheckpointMismatchError: its tensors do not fit the model (all differences listed).
+    """
     cfg, tensors, _ = read_checkpoint(path)
     model = ResWorld(cfg)
-    result = model.load_state_dict(tensors, strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        raise CheckpointError(
-            f"{path}: missing {result.missing_keys[:5]}..., unexpected {result.unexpected_keys[:5]}..."
-        )
+    report = compare_state_dict(tensors, model)
+    if not report.ok:
+        raise CheckpointMismatchError(path, report)
+    model.load_state_dict(tensors, strict=True)
     return cfg, model.eval()

@@ -1,8 +1,10 @@
 """``resworld eval``: open-loop L2 / collision of a checkpoint or exported model directory.
 
 Runs a ``.safetensors`` checkpoint in PyTorch, or a directory with ``manifest.json``
-through onnxruntime (no torch needed then), plus the constant-velocity and
-stationary baselines, and writes the table as JSON and Markdown.
+through onnxruntime (no torch needed then), and writes the table as JSON and
+Markdown: the model's final trajectory (``model``), its prior trajectory (``prior``,
+so the refinement's gain is in every table) and the constant-velocity and stationary
+baselines.
 """
 
 from __future__ import annotations
@@ -14,7 +16,15 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, help="checkpoint (.safetensors) or exported model directory")
-    parser.add_argument("--data", required=True, help="synthetic dataset directory")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", help="synthetic dataset directory")
+    source.add_argument("--nuscenes", metavar="DATAROOT", help="a nuScenes tree: L2 on one scene, inputs as the released pipeline builds them")
+    parser.add_argument("--version", default="v1.0-mini", help="nuScenes table directory (default %(default)s)")
+    parser.add_argument("--scene", default=None, help="nuScenes scene name (with --nuscenes)")
+    parser.add_argument("--can-bus-dir", default=None, help="CAN-bus expansion directory (default <dataroot>/can_bus)")
+    parser.add_argument("--max-frames", type=int, default=None, help="only the scene's first N samples")
+    parser.add_argument("--compare", default=None, metavar="REPLAY_JSON",
+                        help="a `resworld replay-nuscenes --json` file: report the largest distance between its plans and these")
     parser.add_argument("--split", default="val", help="train, val or all")
     parser.add_argument("--json", default=None, help="write the result here")
     parser.add_argument("--markdown", default=None, help="write the Markdown table here")
@@ -28,9 +38,12 @@ def run(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate, load_planner, markdown_table
 
     planner, config = load_planner(args.model, args.threads)
+    if args.nuscenes is not None:
+        return _run_nuscenes(args, planner, config)
     dataset = SynthDataset(args.data)
     split = None if args.split == "all" else args.split
-    samples = SampleTable(dataset, split, config["num_frames"] - 1, require_future=True, wrap_yaw=config.get("can_bus_wrap_yaw", True))
+    samples = SampleTable(dataset, split, config["num_frames"] - 1, require_future=True, wrap_yaw=config.get("can_bus_wrap_yaw", True),
+                          can_bus_rotation=config.get("can_bus_rotation", "quaternion"))
     result = evaluate(planner, samples, args.batch_size)
     table = markdown_table(result)
     print(table)
@@ -38,4 +51,41 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")
+    return 0
+
+
+def _run_nuscenes(args: argparse.Namespace, planner, config) -> int:
+    import sys
+
+    from clients.nuscenes import NuScenesFormatError, NuScenesTables
+    from clients.nuscenes.samples import released_samples
+    from model.evaluate import evaluate_logged
+
+    if args.scene is None:
+        print("resworld eval: --nuscenes needs --scene", file=sys.stderr)
+        return 2
+    try:
+        samples = released_samples(NuScenesTables(args.nuscenes, args.version), args.scene, config, args.can_bus_dir, args.max_frames)
+    except (NuScenesFormatError, ValueError) as exc:
+        print(f"resworld eval: {exc}", file=sys.stderr)
+        return 2
+    reference = None
+    if args.compare:
+        replayed = {f["sample_token"]: f["final_waypoints"] for f in json.loads(Path(args.compare).read_text())["frames"]}
+        missing = [s["sample_token"] for s in samples if s["sample_token"] not in replayed]
+        if missing:
+            print(f"resworld eval: {args.compare} has no plan for sample {missing[0]}", file=sys.stderr)
+            return 2
+        reference = [replayed[s["sample_token"]] for s in samples]
+    result = evaluate_logged(planner, samples, args.batch_size, reference)
+    mean = result["mean_l2"]
+    if mean is None:
+        print(f"mean L2: - (no sample of the {len(samples)} has all 6 future steps)")
+    else:
+        print(f"mean L2 over {result['scored_frames']} of {len(samples)} samples: 1s {mean['1s']:.3f} m, "
+              f"2s {mean['2s']:.3f} m, 3s {mean['3s']:.3f} m, avg {mean['avg']:.3f} m")
+    if reference is not None:
+        print(f"largest distance to the plans of {args.compare}: {result['max_abs_diff_to_reference_m']:.3g} m")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0

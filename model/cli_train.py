@@ -2,6 +2,11 @@
 
     resworld train --config tiny --synth-scenes 60 --synth-seed 0 --data data/synth \
         --out runs/tiny --steps 2000 --ship weights/tiny.safetensors
+
+A run directory that holds ``last.pt`` is resumed when its run has the same
+configuration (model, recipe, sample count), refused with the differences named
+when it does not; ``--fresh`` starts it over. Run the same command again after an
+interruption and it continues where it stopped.
 """
 
 from __future__ import annotations
@@ -9,12 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import time
 from dataclasses import fields
 from pathlib import Path
 
-from model.config import CONFIGS, get_config
-from model.train import TrainConfig, Trainer
+from model.config import CONFIGS, LossConfig, ResWorldConfig, get_config
+from model.train import ResumeMismatchError, TrainConfig, Trainer
 
 VARIANTS = {  # the paper's Table 3 ablation
     "full": {"flags__use_tr_world": True, "flags__use_fgtr": True},
@@ -24,22 +30,42 @@ VARIANTS = {  # the paper's Table 3 ablation
 }
 
 
+def add_loss_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--plan-weight`` etc.: the objective's weights (``model.config.LossConfig``; default: the released ones)."""
+    for f in fields(LossConfig):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=float, default=None, dest=f"loss_{f.name}",
+                            help=f"loss weight (default {f.default:g})")
+
+
+def with_loss_arguments(cfg: ResWorldConfig, args: argparse.Namespace) -> ResWorldConfig:
+    """The config with the loss weights given on the command line."""
+    changes = {f"loss__{f.name}": getattr(args, f"loss_{f.name}") for f in fields(LossConfig) if getattr(args, f"loss_{f.name}") is not None}
+    return cfg.replace(**changes) if changes else cfg
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="tiny", choices=sorted(CONFIGS))
     parser.add_argument("--data", required=True, help="synthetic dataset directory (written first if --synth-scenes)")
-    parser.add_argument("--out", required=True, help="run directory (resumes if it holds last.pt)")
+    parser.add_argument("--out", required=True, help="run directory (resumes the run it holds if the configuration matches)")
+    parser.add_argument("--fresh", action="store_true", help="remove the run in --out and start over")
     parser.add_argument("--synth-scenes", type=int, default=0, help="generate this many scenes into --data first")
     parser.add_argument("--synth-seed", type=int, default=0)
     parser.add_argument("--synth-frames", type=int, default=None, help="keyframes per scene")
     parser.add_argument("--variant", choices=sorted(VARIANTS), default="full")
     parser.add_argument("--temporal-mode", choices=["project", "warp"], default=None)
     parser.add_argument("--ego-status", action=argparse.BooleanOptionalAction, default=None)
-    parser.add_argument("--future-supervision", action="store_true")
+    parser.add_argument("--future-supervision", action="store_true", help="L1 of B_future against the next frame's BEV (ablation)")
+    parser.add_argument("--residual-refinement", action="store_true", help="final = prior + MLP correction (experiment)")
     parser.add_argument("--ship", default=None, help="copy the EMA checkpoint here when done")
     parser.add_argument("--no-eval", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
+    add_loss_arguments(parser)
     for f in fields(TrainConfig):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None, dest=f"tc_{f.name}")
+        flag, dest = f"--{f.name.replace('_', '-')}", f"tc_{f.name}"
+        if isinstance(f.default, bool):  # --depth-loss / --no-depth-loss (type=bool would read "False" as true)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, dest=dest)
+        else:
+            parser.add_argument(flag, type=type(f.default), default=None, dest=dest)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,6 +81,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = cfg.replace(flags__ego_status=args.ego_status)
     if args.future_supervision:
         cfg = cfg.replace(flags__future_supervision=True)
+    if args.residual_refinement:
+        cfg = cfg.replace(flags__residual_refinement=True)
+    cfg = with_loss_arguments(cfg, args)
     tc = TrainConfig(**{f.name: getattr(args, f"tc_{f.name}") for f in fields(TrainConfig) if getattr(args, f"tc_{f.name}") is not None})
     if args.synth_scenes:
         if not (Path(args.data) / "index.json").is_file():
@@ -62,16 +91,22 @@ def run(args: argparse.Namespace) -> int:
             write_dataset(args.data, args.synth_scenes, args.synth_seed, frames_per_scene=args.synth_frames, render=render)
         print(f"data ready in {time.perf_counter() - start:.0f}s: {args.data}", flush=True)
     dataset = SynthDataset(args.data)
-    train = SampleTable(dataset, "train", cfg.num_frames - 1, wrap_yaw=cfg.can_bus_wrap_yaw)
+    train = SampleTable(dataset, "train", cfg.num_frames - 1, wrap_yaw=cfg.can_bus_wrap_yaw, can_bus_rotation=cfg.can_bus_rotation)
+    val = None
+    if not args.no_eval:
+        val = SampleTable(dataset, "val", cfg.num_frames - 1, require_future=True, wrap_yaw=cfg.can_bus_wrap_yaw, can_bus_rotation=cfg.can_bus_rotation)
     print(f"{len(train)} training samples loaded ({time.perf_counter() - start:.0f}s)", flush=True)
-    trainer = Trainer(cfg, tc, train, args.out)
+    try:
+        trainer = Trainer(cfg, tc, train, args.out, val_samples=val, fresh=args.fresh, log=lambda line: print(line, flush=True))
+    except ResumeMismatchError as exc:
+        print(f"resworld train: {exc}", file=sys.stderr)
+        return 2
     trainer.run(progress=not args.no_progress)
     out = Path(args.out)
     if args.ship:
         Path(args.ship).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(out / "ema.safetensors", args.ship)
-    if not args.no_eval:
-        val = SampleTable(dataset, "val", cfg.num_frames - 1, require_future=True, wrap_yaw=cfg.can_bus_wrap_yaw)
+    if val is not None:
         planner, _ = torch_planner(out / "ema.safetensors")
         result = evaluate(planner, val)
         (out / "eval.json").write_text(json.dumps(result, indent=2))

@@ -23,6 +23,7 @@ TemporalMode = Literal["project", "warp"]
 ResidualMode = Literal["official", "paper"]
 RefPointMode = Literal["official", "geometric"]
 CameraVectorMode = Literal["key", "own"]
+CanBusRotationMode = Literal["released", "quaternion"]  # resworld.geometry.CAN_BUS_ROTATIONS
 
 CAMERA_ORDER_OFFICIAL = (
     "CAM_FRONT_LEFT",
@@ -35,6 +36,7 @@ CAMERA_ORDER_OFFICIAL = (
 
 # Driving command index order of the released code (VAD converter): the final GT
 # lateral position decides (x >= 2 m right, x <= -2 m left, else straight).
+# The service imports it from here: this module stays standard-library only (no torch).
 COMMANDS = ("right", "left", "straight")
 
 
@@ -179,6 +181,11 @@ class Flags:
         ego_status: the paper's "+ ego status" variant ("in planner", as BEVPlanner):
             the current frame's CAN-bus vector is embedded and added to the waypoint
             queries. Off in the released model (its state_dict has no such keys).
+        residual_refinement: the refinement MLP (``ego_fut_decoder``) predicts a
+            per-step correction added to the prior's per-step offsets
+            (``final = prior + MLP(W)``) instead of the whole trajectory (eq. 9 and
+            the released code regress ``final = MLP(W)``). Same state_dict keys; an
+            experiment, off in ``official`` and ``tiny``.
     """
 
     temporal_mode: TemporalMode = "project"
@@ -189,6 +196,7 @@ class Flags:
     use_fgtr: bool = True
     future_supervision: bool = False
     ego_status: bool = False
+    residual_refinement: bool = False
 
 
 @dataclass(frozen=True)
@@ -214,6 +222,11 @@ class ResWorldConfig:
         can_bus_wrap_yaw: wrap the CAN-bus yaw difference into (-180, 180] degrees;
             the released code does not (``docs/conventions.md``). An input
             convention the model was trained with, so it travels with the config.
+        can_bus_rotation: what the CAN-bus entries [3:7] hold. ``released``:
+            [w, w, w, w], the rotation quaternion's scalar part four times with the
+            logged sign (what the released pipeline built, so every converted released
+            checkpoint); ``quaternion``: the unit quaternion (w, x, y, z) with w >= 0
+            (the models trained here). A config without the field means ``quaternion``.
     """
 
     name: str = "official"
@@ -222,11 +235,16 @@ class ResWorldConfig:
     history_tolerance_s: float = 0.15
     step_s: float = 0.5
     can_bus_wrap_yaw: bool = True
+    can_bus_rotation: CanBusRotationMode = "quaternion"
     image: ImageConfig = field(default_factory=ImageConfig)
     bev: BevConfig = field(default_factory=BevConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     flags: Flags = field(default_factory=Flags)
     loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        if self.can_bus_rotation not in ("released", "quaternion"):
+            raise ValueError(f"can_bus_rotation must be 'released' or 'quaternion', got {self.can_bus_rotation!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -290,7 +308,7 @@ def _build(kind: type, value: Any) -> Any:
 
 def official_config() -> ResWorldConfig:
     """The released model: ResNet-50, 6 x 256 x 704, 256 x 100 x 100 BEV, k = 2."""
-    return ResWorldConfig(name="official", can_bus_wrap_yaw=False)
+    return ResWorldConfig(name="official", can_bus_wrap_yaw=False, can_bus_rotation="released")
 
 
 def tiny_config() -> ResWorldConfig:

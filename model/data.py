@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from resworld.geometry import can_bus_matrix
+from resworld.geometry import can_bus_matrix, can_bus_row, check_can_bus_rotation
 
 
 class SampleTable(Sequence):
@@ -25,13 +25,24 @@ class SampleTable(Sequence):
         num_history: k (history frames per sample).
         require_future: keep only samples with all 6 future steps valid (the metric's rule).
         wrap_yaw: CAN-bus yaw-difference wrapping (the config's ``can_bus_wrap_yaw``).
+        can_bus_rotation: what CAN-bus [3:7] holds (the config's ``can_bus_rotation``):
+            ``quaternion`` or the released ``[w, w, w, w]``.
     """
 
-    def __init__(self, dataset: Any, split: str | None, num_history: int = 2, require_future: bool = False, wrap_yaw: bool = True):
+    def __init__(
+        self,
+        dataset: Any,
+        split: str | None,
+        num_history: int = 2,
+        require_future: bool = False,
+        wrap_yaw: bool = True,
+        can_bus_rotation: str = "quaternion",
+    ):
         self.frames: list[Any] = []
         self.index: list[tuple[int, ...]] = []
         self.next_index: list[int] = []
         self.wrap_yaw = wrap_yaw
+        self.can_bus_rotation = check_can_bus_rotation(can_bus_rotation)
         scenes = dataset.split(split) if split else dataset.scene_ids
         for scene_id in scenes:
             base = len(self.frames)
@@ -60,7 +71,7 @@ class SampleTable(Sequence):
             "post_rot": np.stack([f.post_rot for f in frames]).astype(np.float32),
             "post_tran": np.stack([f.post_tran for f in frames]).astype(np.float32),
             "ego_to_global": np.stack([f.ego_to_global for f in frames]),
-            "can_bus": can_bus_matrix(np.stack([f.can_bus_row for f in frames]), wrap_yaw=self.wrap_yaw),
+            "can_bus": can_bus_matrix(self._can_bus_rows(frames), wrap_yaw=self.wrap_yaw),
             "command": np.int64(cur.command),
             "gt_future": cur.gt_future.astype(np.float32),
             "gt_valid": cur.gt_future_valid.astype(bool),
@@ -72,3 +83,8 @@ class SampleTable(Sequence):
             "next_ego_to_global": self.frames[self.next_index[i]].ego_to_global,
             "next_valid": np.bool_(self.next_index[i] != self.index[i][0]),
         }
+
+    def _can_bus_rows(self, frames: Sequence[Any]) -> np.ndarray:
+        if self.can_bus_rotation == "quaternion":
+            return np.stack([f.can_bus_row for f in frames])  # as the world stored them
+        return np.stack([can_bus_row(f.ego_to_global, f.ego_status, self.can_bus_rotation) for f in frames])

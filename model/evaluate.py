@@ -7,13 +7,15 @@ same JSON layout::
     {"rows": [{"method", "style", "l2": {"1s", "2s", "3s", "avg"},
                "collision": {"1s", "2s", "3s", "avg"}}, ...], "samples": N}
 
-L2 in metres, collision in %. Baselines: constant velocity from the CAN bus
-(current velocity held for 3 s) and stationary (all zeros).
+L2 in metres, collision in %. Methods: ``model`` (the final, refined trajectory),
+``prior`` (the same model's prior trajectory, so that the refinement's gain is in
+every table) and the baselines constant velocity from the CAN bus (current velocity
+held for 3 s) and stationary (all zeros).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,23 +24,33 @@ import numpy as np
 from model.metrics import MetricAccumulator, constant_velocity_offsets, cumulative, occupancy
 
 INPUT_KEYS = ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran", "ego_to_global", "can_bus", "command")
-# batch of numpy inputs -> final trajectories (B, modes, steps, 2), per-step offsets
-Planner = Callable[[dict[str, np.ndarray]], np.ndarray]
+# the head's trajectory outputs, by their graph output names; each (B, modes, steps, 2) per-step offsets
+TRAJECTORY_KEYS = ("final_trajectory", "prior_trajectory")
+# batch of numpy inputs -> {"final_trajectory", "prior_trajectory"}; a bare array is the final trajectory alone
+Planner = Callable[[dict[str, np.ndarray]], "Mapping[str, np.ndarray] | np.ndarray"]
+# method name of each trajectory in the tables
+METHOD_OF = {"final_trajectory": "model", "prior_trajectory": "prior"}
 
 
 def torch_planner(checkpoint: str | Path) -> tuple[Planner, dict[str, Any]]:
-    import torch
-
     from model.checkpoint import load_checkpoint
 
     cfg, model = load_checkpoint(checkpoint)
+    return module_planner(model), cfg.to_dict()
 
-    def plan(batch: dict[str, np.ndarray]) -> np.ndarray:
+
+def module_planner(model: Any) -> Planner:
+    """A planner over an in-memory ``ResWorld`` (put in eval mode here)."""
+    import torch
+
+    model.eval()
+
+    def plan(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         with torch.no_grad():
             out = model(**{k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in INPUT_KEYS})
-        return out.final_trajectory.numpy()
+        return {k: getattr(out, k).numpy() for k in TRAJECTORY_KEYS}
 
-    return plan, cfg.to_dict()
+    return plan
 
 
 def onnx_planner(model_dir: str | Path, threads: int = 0) -> tuple[Planner, dict[str, Any]]:
@@ -48,8 +60,9 @@ def onnx_planner(model_dir: str | Path, threads: int = 0) -> tuple[Planner, dict
     runtime = load_model(model_dir, RuntimeOptions(intra_op_threads=threads))
     config = runtime.manifest.config
 
-    def plan(batch: dict[str, np.ndarray]) -> np.ndarray:
-        return plan_offline(runtime.run, config, **{k: batch[k] for k in INPUT_KEYS})["final_trajectory"]
+    def plan(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = plan_offline(runtime.run, config, **{k: batch[k] for k in INPUT_KEYS})
+        return {k: out[k] for k in TRAJECTORY_KEYS}
 
     return plan, config
 
@@ -66,24 +79,98 @@ def stack(samples: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, n
     return {k: np.stack([np.asarray(s[k]) for s in samples]) for k in keys}
 
 
+def trajectories(planner: Planner, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The planner's trajectories by output name (a bare array is ``final_trajectory``)."""
+    out = planner(batch)
+    if isinstance(out, np.ndarray):
+        return {"final_trajectory": out}
+    unknown = set(out) - set(TRAJECTORY_KEYS)
+    if "final_trajectory" not in out or unknown:
+        raise ValueError(f"a planner returns {sorted(TRAJECTORY_KEYS)} (final required), got {sorted(out)}")
+    return dict(out)
+
+
 def evaluate(planner: Planner | None, samples: Sequence[dict[str, Any]], batch_size: int = 4) -> dict[str, Any]:
-    """Metrics of the planner (if any) and the baselines over samples with a full future."""
-    accs = {"constant_velocity": MetricAccumulator(), "stationary": MetricAccumulator()}
+    """Metrics of the planner (if any: its final and, when it gives one, its prior
+    trajectory) and the baselines over samples with a full future."""
+    baselines = {"constant_velocity": MetricAccumulator(), "stationary": MetricAccumulator()}
+    planned: dict[str, MetricAccumulator] = {}  # "model" (final), "prior" if the planner gives it
     if planner is not None:
-        accs = {"model": MetricAccumulator(), **accs}
-    kept = [s for s in samples if bool(np.all(s["gt_valid"]))]
-    for start in range(0, len(kept), batch_size):
-        chunk = kept[start : start + batch_size]
-        preds = planner(stack(chunk, INPUT_KEYS)) if planner is not None else None
+        planned["model"] = MetricAccumulator()
+    kept = 0
+    for chunk in _scored_chunks(samples, batch_size):
+        kept += len(chunk)
+        preds = trajectories(planner, stack(chunk, INPUT_KEYS)) if planner is not None else {}
         for j, sample in enumerate(chunk):
             gt = cumulative(sample["gt_future"])
             occ = occupancy(sample["agent_boxes"], sample["agent_valid"])
-            if preds is not None:
-                accs["model"].add(cumulative(preds[j, int(sample["command"])]), gt, occ)
-            accs["constant_velocity"].add(cumulative(constant_velocity_offsets(sample["can_bus"][0])), gt, occ)
-            accs["stationary"].add(np.zeros_like(gt), gt, occ)
-    rows = [row for name, acc in accs.items() for row in acc.rows(name)]
-    return {"rows": rows, "samples": len(kept)}
+            command = int(sample["command"])
+            for key in TRAJECTORY_KEYS:  # model first, then prior
+                if key in preds:
+                    planned.setdefault(METHOD_OF[key], MetricAccumulator()).add(cumulative(preds[key][j, command]), gt, occ)
+            baselines["constant_velocity"].add(cumulative(constant_velocity_offsets(sample["can_bus"][0])), gt, occ)
+            baselines["stationary"].add(np.zeros_like(gt), gt, occ)
+    rows = [row for name, acc in {**planned, **baselines}.items() for row in acc.rows(name)]
+    return {"rows": rows, "samples": kept}
+
+
+def _scored_chunks(samples: Sequence[dict[str, Any]], batch_size: int):
+    """Batches of the samples with a whole valid future, assembled one batch at a time."""
+    chunk: list[dict[str, Any]] = []
+    for i in range(len(samples)):
+        sample = samples[i]
+        if bool(np.all(sample["gt_valid"])):
+            chunk.append(sample)
+        if len(chunk) == batch_size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def commanded_plans(planner: Planner, samples: Sequence[dict[str, Any]], batch_size: int = 4) -> np.ndarray:
+    """(S, steps, 2) cumulative waypoints of each sample's commanded mode (the test-time selection)."""
+    out = []
+    for start in range(0, len(samples), batch_size):
+        chunk = samples[start : start + batch_size]
+        preds = trajectories(planner, stack(chunk, INPUT_KEYS))["final_trajectory"]
+        out.extend(cumulative(preds[j, int(s["command"])]) for j, s in enumerate(chunk))
+    return np.stack(out)
+
+
+def evaluate_logged(
+    planner: Planner, samples: Sequence[dict[str, Any]], batch_size: int = 4, reference: Sequence[Sequence[Sequence[float]]] | None = None
+) -> dict[str, Any]:
+    """L2 (VAD "AVG" style) of the planner on logged samples without agent boxes (nuScenes).
+
+    Samples come from ``clients.nuscenes.samples.released_samples``; every sample is
+    planned, the samples with all 6 future steps are scored. ``reference`` (per-sample
+    cumulative waypoints, e.g. the service's plans from ``resworld replay-nuscenes
+    --json``) adds their largest distance to these plans, in metres.
+    """
+    plans = commanded_plans(planner, samples, batch_size)
+    frames, scored = [], []
+    for sample, plan in zip(samples, plans):
+        gt = cumulative(sample["gt_future"])
+        full = bool(np.all(sample["gt_valid"]))
+        d = np.linalg.norm(plan - gt, axis=-1)
+        l2 = {f"{k}s": float(d[: 2 * k].mean()) for k in (1, 2, 3)} if full else None
+        if l2 is not None:
+            l2["avg"] = float(np.mean([l2["1s"], l2["2s"], l2["3s"]]))
+            scored.append(l2)
+        frames.append({"sample_token": sample.get("sample_token"), "command": int(sample["command"]),
+                       "final_waypoints": plan.tolist(), "l2": l2})
+    result: dict[str, Any] = {
+        "frames": frames,
+        "scored_frames": len(scored),
+        "mean_l2": {k: float(np.mean([x[k] for x in scored])) for k in scored[0]} if scored else None,
+    }
+    if reference is not None:
+        ref = np.asarray(reference, dtype=np.float64)
+        if ref.shape != plans.shape:
+            raise ValueError(f"reference plans have shape {ref.shape}, the samples give {plans.shape}")
+        result["max_abs_diff_to_reference_m"] = float(np.abs(ref - plans).max())
+    return result
 
 
 def markdown_table(result: dict[str, Any]) -> str:
@@ -97,4 +184,20 @@ def markdown_table(result: dict[str, Any]) -> str:
         cr = " | ".join(f"{row['collision'][k]:.2f}" for k in ("1s", "2s", "3s", "avg"))
         lines.append(f"| {row['method']} | {row['style']} | {l2} | {cr} |")
     lines.append(f"\n{result['samples']} samples; L2 in m, collision rate (CR) in %.")
+    gain = refinement_gain(result)
+    if gain is not None:
+        lines.append(
+            f"Refinement (model against its own prior, UniAD avg L2): {gain['final_l2_avg']:.3f} m against "
+            f"{gain['prior_l2_avg']:.3f} m ({gain['change_pct']:+.1f} %; negative = the refinement helps)."
+        )
     return "\n".join(lines)
+
+
+def refinement_gain(result: dict[str, Any], style: str = "uniad") -> dict[str, float] | None:
+    """Final against prior average L2 of one metric style; None without a prior row."""
+    rows = {(r["method"], r["style"]): r for r in result["rows"]}
+    final, prior = rows.get(("model", style)), rows.get(("prior", style))
+    if final is None or prior is None:
+        return None
+    f, p = final["l2"]["avg"], prior["l2"]["avg"]
+    return {"final_l2_avg": f, "prior_l2_avg": p, "change_pct": 100.0 * (f - p) / p if p > 0 else 0.0}

@@ -14,12 +14,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from model import sampling
 from model.blocks import (
     MLN,
+    ConvModule,
     Decoder,
     DeformableAttention,
     LearnedPositionalEncoding,
@@ -35,17 +35,6 @@ class HeadOutputs(NamedTuple):
     prior_trajectory: torch.Tensor  # (B, modes, steps, 2) per-step offsets, planning frame, m
     final_trajectory: torch.Tensor  # (B, modes, steps, 2)
     bev_future: torch.Tensor  # (B, E, rows, cols) B_future (B_fuse when TR-World is off)
-
-
-class ConvModule(nn.Module):
-    """mmcv ConvModule(conv with bias, ReLU) under the released name ``conv``."""
-
-    def __init__(self, cin: int, cout: int):
-        super().__init__()
-        self.conv = nn.Conv2d(cin, cout, 3, padding=1, bias=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.conv(x))
 
 
 def trajectory_decoder(dims: int) -> nn.Sequential:
@@ -93,7 +82,7 @@ class ResWorldHead(nn.Module):
         self.navi_se = SELayerMLP(e)
         self.canbus_mlp = Mlp(hc.can_bus_dims, e, e)
         self.canbus_se = SELayerMLP(e)
-        self.bev_fusion_conv = ConvModule(cfg.num_frames * e, e)
+        self.bev_fusion_conv = ConvModule(cfg.num_frames * e, e, 3, padding=1, relu=True)
         self.way_point = nn.Embedding(self.num_queries, 2 * e)
         self.tokenlearner = TokenLearner(2 * e, hc.tokenlearner_hidden, hc.num_tokens)
         self.res_tokenlearner = TokenLearner(2 * e, hc.tokenlearner_hidden, hc.num_tokens)
@@ -106,6 +95,11 @@ class ResWorldHead(nn.Module):
         self.positional_encoding = LearnedPositionalEncoding(e // 2, rows, cols)
         if cfg.flags.ego_status:
             self.ego_status_mlp = Mlp(hc.can_bus_dims, e, e)
+        if cfg.flags.residual_refinement:
+            # the correction starts at zero, so training starts from final = prior; the
+            # earlier layers draw the same random numbers as without the flag
+            nn.init.zeros_(self.ego_fut_decoder[-1].weight)
+            nn.init.zeros_(self.ego_fut_decoder[-1].bias)
 
     def reference_points(self, waypoints: torch.Tensor) -> torch.Tensor:
         """Absolute planning-frame waypoints (B, Q, 2) -> normalised BEV (column, row) in [0, 1].
@@ -193,6 +187,8 @@ class ResWorldHead(nn.Module):
             reference = self.reference_points(waypoints)
             refined = self.col_attn(queries, future, reference)
             final = self.ego_fut_decoder(refined).transpose(0, 1).reshape(b, hc.num_modes, hc.fut_steps, 2)
+            if cfg.flags.residual_refinement:  # experiment: (9) as a correction, T_final = T_prior + MLP(W)
+                final = prior + final
         else:  # baseline (SSR-like): the prior is the plan
             final = prior
 

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.blocks import Mlp
+from model.blocks import ConvModule, Mlp
 from model.config import ResWorldConfig
 from model.resnet import BasicBlock, ResNet
 
@@ -25,19 +25,6 @@ from model.resnet import BasicBlock, ResNet
 class ImageOutputs(NamedTuple):
     frustum: torch.Tensor  # (B, N, C, D, Wf)
     depth: torch.Tensor  # (B, N, D, Hf, Wf) depth probabilities
-
-
-class ConvModule(nn.Module):
-    """mmcv ConvModule without norm: ``<p>.conv`` with bias, optional ReLU."""
-
-    def __init__(self, cin: int, cout: int, kernel: int, padding: int = 0, relu: bool = False):
-        super().__init__()
-        self.conv = nn.Conv2d(cin, cout, kernel, padding=padding, bias=True)
-        self.relu = relu
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.conv(x)
-        return F.relu(x) if self.relu else x
 
 
 class CustomFPN(nn.Module):
@@ -168,32 +155,65 @@ def camera_vector(
     return torch.cat(parts, dim=-1)
 
 
-class ImageStage(nn.Module):
-    """images (B, N, H, W, 3) uint8 RGB + calibration -> frustum features.
+class ImageNormalise(nn.Module):
+    """(M, H, W, 3) uint8 RGB -> (M, 3, H, W) float32 network input.
 
-    Args:
-        cfg: network config; ``cfg.image`` sets sizes and normalisation.
+    Holds constants only (non-persistent buffers, no state_dict entries), as
+    modules so that ``.to()`` moves them with the model.
     """
 
     def __init__(self, cfg: ResWorldConfig):
         super().__init__()
         ic = cfg.image
-        self.cfg = cfg
-        self.img_backbone = ResNet(ic.backbone_depth, ic.backbone_width, out_indices=(2, 3))
-        self.img_neck = CustomFPN(self.img_backbone.out_channels[2:], ic.neck_channels)
-        self.img_view_transformer = ViewTransformer(cfg)
-        order = [2, 1, 0] if ic.bgr else [0, 1, 2]
+        self.channel_order = [2, 1, 0] if ic.bgr else [0, 1, 2]
         # mean/std apply position-wise after the channel swap (mmcv imnormalize quirk)
         self.register_buffer("mean", torch.tensor(ic.mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(ic.std).view(1, 3, 1, 1), persistent=False)
-        self.channel_order = order
 
-    def normalise(self, images: torch.Tensor) -> torch.Tensor:
-        """(M, H, W, 3) uint8 RGB -> (M, 3, H, W) float32 network input."""
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = images.permute(0, 3, 1, 2).to(torch.float32)
         if self.channel_order != [0, 1, 2]:
             x = x[:, self.channel_order]
         return (x - self.mean) / self.std
+
+
+class ImageStage(nn.Module):
+    """images (B, N, H, W, 3) uint8 RGB + calibration -> frustum features.
+
+    The stage runs the modules it is given: :class:`model.network.ResWorld` passes
+    its own (released names), so its ``image_stage`` is a view over the model's
+    weights; :meth:`build` makes a stage with new modules.
+
+    Args:
+        cfg: network config; ``cfg.image`` sets sizes and normalisation.
+        img_backbone: ResNet trunk (strides 16 and 32 out).
+        img_neck: CustomFPN to one stride-16 map.
+        img_view_transformer: holds the DepthNet.
+        normalise: uint8 RGB -> network input.
+    """
+
+    def __init__(
+        self,
+        cfg: ResWorldConfig,
+        img_backbone: ResNet,
+        img_neck: CustomFPN,
+        img_view_transformer: ViewTransformer,
+        normalise: ImageNormalise,
+    ):
+        super().__init__()
+        self.cfg = cfg
+        self.img_backbone = img_backbone
+        self.img_neck = img_neck
+        self.img_view_transformer = img_view_transformer
+        self.normalise = normalise
+
+    @classmethod
+    def build(cls, cfg: ResWorldConfig) -> "ImageStage":
+        """A stage with freshly initialised modules."""
+        ic = cfg.image
+        backbone = ResNet(ic.backbone_depth, ic.backbone_width, out_indices=(2, 3))
+        neck = CustomFPN(backbone.out_channels[2:], ic.neck_channels)
+        return cls(cfg, backbone, neck, ViewTransformer(cfg), ImageNormalise(cfg))
 
     def forward(
         self,

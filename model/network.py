@@ -2,9 +2,11 @@
 
 The state_dict has the released top-level prefixes (``img_backbone``, ``img_neck``,
 ``img_view_transformer``, ``pre_process_net``, ``img_bev_encoder_backbone``,
-``img_bev_encoder_neck``, ``pts_bbox_head``). The stage modules (``image_stage``,
-``bev_stage``, ``head``) share those submodules, so the service's stage-by-stage
-path and :meth:`ResWorld.forward` run one code.
+``img_bev_encoder_neck``, ``pts_bbox_head``). ``image_stage`` and ``bev_stage`` are
+views built on access over those same submodules (``head`` is ``pts_bbox_head``),
+so the service's stage-by-stage path and :meth:`ResWorld.forward` run one code,
+and ``.to()``, ``.train()``, ``.parameters()`` and ``state_dict()`` are plain
+``nn.Module`` behaviour over the registered submodules.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ class ResWorld(nn.Module):
     def __init__(self, cfg: ResWorldConfig):
         super().__init__()
         self.cfg = cfg
-        image, bev = ImageStage(cfg), BevStage(cfg)
+        image, bev = ImageStage.build(cfg), BevStage.build(cfg)
         self.img_backbone = image.img_backbone
         self.img_neck = image.img_neck
         self.img_view_transformer = image.img_view_transformer
@@ -57,27 +59,29 @@ class ResWorld(nn.Module):
         self.img_bev_encoder_backbone = bev.img_bev_encoder_backbone
         self.img_bev_encoder_neck = bev.img_bev_encoder_neck
         self.pts_bbox_head = ResWorldHead(cfg)
-        # Stage wrappers share the submodules above; kept out of _modules so that
-        # the state_dict has each parameter once, under its released name.
-        object.__setattr__(self, "image_stage", image)
-        object.__setattr__(self, "bev_stage", bev)
+        # constants of the stages (non-persistent buffers: no state_dict entries)
+        self.image_normalise = image.normalise
+        self.bev_grid = bev.grid
 
     @property
     def head(self) -> ResWorldHead:
         return self.pts_bbox_head
 
-    def train(self, mode: bool = True) -> "ResWorld":
-        super().train(mode)
-        self.image_stage.training = mode
-        self.bev_stage.training = mode
-        return self
+    @property
+    def image_stage(self) -> ImageStage:
+        """The image stage as a view over this model's submodules (a new light wrapper per access)."""
+        stage = ImageStage(self.cfg, self.img_backbone, self.img_neck, self.img_view_transformer, self.image_normalise)
+        stage.training = self.training  # the wrapper's own flag only; its submodules keep theirs
+        return stage
 
-    def _apply(self, fn, recurse: bool = True):
-        # keep the stages' own (non-persistent) buffers on the same device/dtype
-        super()._apply(fn, recurse)
-        self.image_stage._apply(fn, recurse=False)
-        self.bev_stage._apply(fn, recurse=False)
-        return self
+    @property
+    def bev_stage(self) -> BevStage:
+        """The BEV stage as a view over this model's submodules (a new light wrapper per access)."""
+        stage = BevStage(
+            self.cfg, self.pre_process_net, self.img_bev_encoder_backbone, self.img_bev_encoder_neck, self.bev_grid
+        )
+        stage.training = self.training
+        return stage
 
     def encode_frames(
         self,
@@ -98,14 +102,15 @@ class ResWorld(nn.Module):
         flags = self.cfg.flags
         frame_to_current, cam_to_current = frame_transforms(ego_to_global, cam_to_ego)
         bevs, depths = [], []
+        image_stage, bev_stage = self.image_stage, self.bev_stage
         # one stage call per frame, exactly as the service runs them on a stream
         for f in range(t):
             # released quirk: the camera vector uses the current frame's extrinsics for every frame
             cam_vec = cam_to_ego[:, 0] if flags.camera_vector == "key" else cam_to_ego[:, f]
             target = cam_to_current[:, f] if flags.temporal_mode == "project" else cam_to_ego[:, f]
             with torch.set_grad_enabled(torch.is_grad_enabled() and (history_grad or f == 0)):
-                img = self.image_stage(images[:, f], intrinsics[:, f], cam_vec, post_rot[:, f], post_tran[:, f])
-                bevs.append(self.bev_stage(img.frustum, intrinsics[:, f], target, post_rot[:, f], post_tran[:, f]).bev)
+                img = image_stage(images[:, f], intrinsics[:, f], cam_vec, post_rot[:, f], post_tran[:, f])
+                bevs.append(bev_stage(img.frustum, intrinsics[:, f], target, post_rot[:, f], post_tran[:, f]).bev)
             depths.append(img.depth)
         return torch.stack(bevs, 1), torch.stack(depths, 1), frame_to_current
 

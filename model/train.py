@@ -2,8 +2,12 @@
 
 AdamW, linear warm-up, gradient clipping, EMA weights (MEGVII schedule), the
 paper's objective plus the optional depth loss; deterministic for a seed;
-resumable (a stop and resume reproduces the uninterrupted run exactly); logs as
-JSONL and CSV, curves as PNG. The shipped checkpoint is the EMA model.
+resumable (a run directory holding ``last.pt`` continues where it stopped, and a
+stop and resume reproduces the uninterrupted run exactly; a directory holding a
+different run is refused). Logs: one progress line every ``log_every`` steps
+(steps/s, samples/s, elapsed, ETA), per-step loss terms (JSONL, CSV), validation
+metrics of the EMA model every ``eval_every`` steps (JSONL, CSV), curves as PNG,
+and the run's compute in ``summary.json``. The shipped checkpoint is the EMA model.
 """
 
 from __future__ import annotations
@@ -12,9 +16,11 @@ import copy
 import csv
 import json
 import math
+import os
+import platform
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +52,12 @@ class TrainConfig:
             released training encodes them under no_grad).
         seed: seeds torch, numpy and the sample order.
         checkpoint_every: steps between resumable checkpoints.
+        log_every: steps between progress lines.
+        eval_every: steps between validation evaluations of the EMA model (0: only
+            after the last step; none without validation samples).
+        eval_samples: validation samples per evaluation, evenly spaced over the
+            split (0: all of them).
+        threads: torch intra-op threads (0: torch's default).
     """
 
     steps: int = 2000
@@ -63,7 +75,22 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 200
     log_every: int = 10
+    eval_every: int = 0
+    eval_samples: int = 128
     threads: int = 0
+
+
+# settings that change how a run is watched, not what it computes: a run may resume with others
+OPERATIONAL_FIELDS = ("checkpoint_every", "log_every", "eval_every", "eval_samples", "threads")
+# every file a run writes into its directory (``fresh`` removes exactly these)
+RUN_FILES = (
+    "last.pt", "last.pt.tmp", "model.safetensors", "ema.safetensors", "log.jsonl", "log.csv",
+    "eval_log.jsonl", "eval_log.csv", "curves.png", "run.json", "summary.json", "eval.json", "eval.md",
+)
+
+
+class ResumeMismatchError(ValueError):
+    """The run directory holds a run whose configuration differs from the requested one."""
 
 
 class EMA:
@@ -172,33 +199,154 @@ def future_target(model: ResWorld, batch: dict[str, torch.Tensor]) -> tuple[torc
 class TrainState:
     step: int = 0
     history: list[dict[str, float]] = field(default_factory=list)
+    evals: list[dict[str, float]] = field(default_factory=list)
+    train_seconds: float = 0.0  # all invocations of this run together
+
+
+def run_identity(cfg: ResWorldConfig, tc: TrainConfig, num_samples: int) -> dict[str, Any]:
+    """What a run computes: a resumed run must match it exactly."""
+    train = {k: v for k, v in asdict(tc).items() if k not in OPERATIONAL_FIELDS}
+    # through JSON, as it is stored: tuples read back as lists
+    return json.loads(json.dumps({"model_config": cfg.to_dict(), "train_config": train, "samples": num_samples}))
+
+
+def identity_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """``key: old -> new`` for every leaf that differs between two nested dicts."""
+    out = []
+    for key in sorted(set(old) | set(new), key=str):
+        a, b = old.get(key, "<absent>"), new.get(key, "<absent>")
+        name = f"{prefix}{key}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(identity_differences(a, b, name + "."))
+        elif a != b:
+            out.append(f"{name}: {a!r} -> {b!r}")
+    return out
+
+
+def format_duration(seconds: float) -> str:
+    """``1h 02m 03s``, ``4m 05s``, ``7s``."""
+    total = int(round(max(seconds, 0.0)))
+    h, rem = divmod(total, 3600)
+    m, sec = divmod(rem, 60)
+    if h:
+        return f"{h}h {m:02d}m {sec:02d}s"
+    if m:
+        return f"{m}m {sec:02d}s"
+    return f"{sec}s"
+
+
+def progress_line(step: int, total: int, done: int, elapsed_s: float, batch_size: int, row: dict[str, float]) -> str:
+    """One progress line: position, rates and ETA over this invocation's ``done`` steps, losses.
+
+    ``step 120/600 (20.0 %) | 0.58 steps/s | 4.6 samples/s | elapsed 3m 27s | ETA 13m 48s |
+    loss 1.234 (plan 0.456, prior 0.432, depth 0.301, future 0.000)`` (one line)
+    """
+    rate = done / elapsed_s if elapsed_s > 0 else 0.0
+    eta = format_duration((total - step) / rate) if rate > 0 else "-"
+    names = (("plan", "plan"), ("prior", "plan_prior"), ("depth", "depth"), ("future", "future"))
+    terms = ", ".join(f"{name} {row[key]:.3f}" for name, key in names)
+    return (
+        f"step {step}/{total} ({100.0 * step / max(total, 1):.1f} %) | {rate:.2f} steps/s | {rate * batch_size:.1f} samples/s"
+        f" | elapsed {format_duration(elapsed_s)} | ETA {eta} | loss {row['total']:.3f} ({terms})"
+    )
+
+
+def machine_description() -> dict[str, Any]:
+    """The machine a run's compute was spent on (for ``summary.json``)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+    }
+
+
+class Subset(Sequence):
+    """A view of some samples of a sequence, assembled on access (samples hold images: no copies kept)."""
+
+    def __init__(self, samples: Sequence[dict[str, Any]], indices: Sequence[int]):
+        self.samples, self.indices = samples, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.samples[self.indices[i]]
+
+
+def eval_subset(samples: Sequence[dict[str, Any]], count: int) -> Subset:
+    """``count`` evenly spaced samples (all when ``count`` is 0 or at least the split)."""
+    n = len(samples)
+    indices = range(n) if count <= 0 or count >= n else np.unique(np.linspace(0, n - 1, count).round().astype(int))
+    return Subset(samples, list(indices))
 
 
 class Trainer:
     """Runs (or resumes) one training run into ``out_dir``.
 
-    Files: ``last.pt`` (resumable: weights, EMA, optimiser, step; tensors only),
-    ``model.safetensors`` / ``ema.safetensors`` (loadable checkpoints),
-    ``log.jsonl``, ``log.csv``, ``curves.png``, ``run.json`` (configs, seeds).
+    A directory holding ``last.pt`` resumes from it if its run has the same identity
+    (model config, train config but for the operational fields, sample count);
+    otherwise :class:`ResumeMismatchError`. ``fresh=True`` removes the run's files
+    first and starts over.
+
+    Files: ``last.pt`` (resumable: weights, EMA, optimiser, step, run identity;
+    tensors and plain values only), ``model.safetensors`` / ``ema.safetensors``
+    (loadable checkpoints), ``log.jsonl`` / ``log.csv`` (per step), ``eval_log.jsonl``
+    / ``eval_log.csv`` (per evaluation), ``curves.png``, ``run.json`` (configs),
+    ``summary.json`` (compute).
+
+    Args:
+        val_samples: validation samples for the evaluations during training (None: none).
+        clock: seconds, monotonic (injected in tests).
+        log: where progress lines go.
     """
 
-    def __init__(self, cfg: ResWorldConfig, tc: TrainConfig, samples: Sequence[dict[str, Any]], out_dir: str | Path):
+    def __init__(
+        self,
+        cfg: ResWorldConfig,
+        tc: TrainConfig,
+        samples: Sequence[dict[str, Any]],
+        out_dir: str | Path,
+        val_samples: Sequence[dict[str, Any]] | None = None,
+        fresh: bool = False,
+        clock: Callable[[], float] = time.perf_counter,
+        log: Callable[[str], None] = print,
+    ):
         self.cfg, self.tc, self.samples = cfg, tc, samples
+        self.val_samples = eval_subset(val_samples, tc.eval_samples) if val_samples is not None else None
+        self.clock, self.log = clock, log
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        if fresh:
+            for name in RUN_FILES:
+                (self.out_dir / name).unlink(missing_ok=True)
         if tc.threads:
             torch.set_num_threads(tc.threads)
         torch.manual_seed(tc.seed)
         np.random.seed(tc.seed)
         random.seed(tc.seed)
+        self.identity = run_identity(cfg, tc, len(samples))
         self.model = ResWorld(cfg).train()
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.ema = EMA(self.model, tc.ema_decay, tc.ema_ramp)
         self.state = TrainState()
         self.order = sample_order(len(samples), tc.steps, tc.batch_size, tc.seed)
+        self.resumed_from: int | None = None
+        self.eval_seconds = 0.0  # of the current invocation
         resume = self.out_dir / "last.pt"
         if resume.is_file():
             self._load(resume)
+            self.resumed_from = self.state.step
 
     def _save(self) -> None:
         blob = {
@@ -208,6 +356,8 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "step": self.state.step,
             "torch_rng": torch.get_rng_state(),
+            "identity": json.dumps(self.identity, sort_keys=True),
+            "train_seconds": self.state.train_seconds,
         }
         tmp = self.out_dir / "last.pt.tmp"
         torch.save(blob, tmp)
@@ -215,30 +365,52 @@ class Trainer:
 
     def _load(self, path: Path) -> None:
         blob = torch.load(str(path), map_location="cpu", weights_only=True)
+        self._check_identity(blob, path)
         self.model.load_state_dict(blob["model"])
         self.ema.model.load_state_dict(blob["ema"])
         self.ema.updates = int(blob["ema_updates"])
         self.optimizer.load_state_dict(blob["optimizer"])
         self.state.step = int(blob["step"])
+        self.state.train_seconds = float(blob.get("train_seconds", 0.0))
         torch.set_rng_state(blob["torch_rng"])
-        log = self.out_dir / "log.jsonl"
-        if log.is_file():
-            rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-            self.state.history = [r for r in rows if r["step"] <= self.state.step]
+        self.state.history = self._read_rows("log.jsonl")
+        self.state.evals = self._read_rows("eval_log.jsonl")
+
+    def _check_identity(self, blob: dict[str, Any], path: Path) -> None:
+        if "identity" in blob:
+            stored = json.loads(blob["identity"])
+        else:  # checkpoints written before the identity was stored: run.json has it
+            run = self.out_dir / "run.json"
+            if not run.is_file():
+                raise ResumeMismatchError(f"{path} records no run configuration; start over with --fresh (fresh=True)")
+            meta = json.loads(run.read_text())
+            stored = run_identity(ResWorldConfig.from_dict(meta["model_config"]), TrainConfig(**meta["train_config"]), meta["samples"])
+        diffs = identity_differences(stored, self.identity)
+        if diffs:
+            shown = "; ".join(diffs[:8]) + (f"; and {len(diffs) - 8} more" if len(diffs) > 8 else "")
+            raise ResumeMismatchError(
+                f"{self.out_dir} holds a run with another configuration ({shown}); it was not resumed. "
+                "Start it over with --fresh (fresh=True), or train into another directory."
+            )
+
+    def _read_rows(self, name: str) -> list[dict[str, float]]:
+        path = self.out_dir / name
+        if not path.is_file():
+            return []
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        return [r for r in rows if r["step"] <= self.state.step]
 
     def run(self, progress: bool = True, stop_at: int | None = None) -> ResWorld:
         """Train to ``tc.steps`` (or pause at ``stop_at`` with a resumable checkpoint)."""
         tc = self.tc
         end = tc.steps if stop_at is None else min(stop_at, tc.steps)
-        (self.out_dir / "run.json").write_text(
-            json.dumps({"model_config": self.cfg.to_dict(), "train_config": asdict(tc), "samples": len(self.samples)}, indent=2)
-        )
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=tc.steps, initial=self.state.step, desc="train", dynamic_ncols=True)
-        start, done = time.time(), 0
+        meta = {"model_config": self.cfg.to_dict(), "train_config": asdict(tc), "samples": len(self.samples)}
+        (self.out_dir / "run.json").write_text(json.dumps(meta, indent=2))
+        if progress and self.resumed_from is not None:
+            self.log(f"resuming {self.out_dir} at step {self.resumed_from}/{tc.steps}")
+        started = mark = self.clock()  # this invocation; the last addition to train_seconds
+        seconds_before, done = self.state.train_seconds, 0
+        self.eval_seconds = 0.0
         while self.state.step < end:
             step = self.state.step
             lr = lr_at(step, tc)
@@ -256,32 +428,85 @@ class Trainer:
             row = {"step": self.state.step, "lr": lr, "grad_norm": grad_norm}
             row.update({k: float(v.detach()) for k, v in losses._asdict().items()})
             self.state.history.append(row)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{row['total']:.3f}", plan=f"{row['plan']:.3f}", rate=f"{done / (time.time() - start):.2f}it/s")
+            if progress and (self.state.step % max(tc.log_every, 1) == 0 or self.state.step == end):
+                self.log(progress_line(self.state.step, tc.steps, done, self.clock() - started, tc.batch_size, row))
+            if tc.eval_every and self.state.step % tc.eval_every == 0 and self.state.step < tc.steps:
+                self._evaluate(progress)
             if self.state.step % tc.checkpoint_every == 0 or self.state.step == tc.steps:
+                now = self.clock()
+                self.state.train_seconds, mark = self.state.train_seconds + now - mark, now
                 self._write_logs()
                 self._save()
-        if bar is not None:
-            bar.close()
+        self.state.train_seconds += self.clock() - mark
         self._write_logs()
         if self.state.step < tc.steps:  # paused
             self._save()
+            self._write_summary(done, self.state.train_seconds - seconds_before)
             return self.ema.model
+        if self.val_samples is not None and (not self.state.evals or self.state.evals[-1]["step"] != self.state.step):
+            self._evaluate(progress)
+            self._write_logs()
         save_checkpoint(self.model, self.out_dir / "model.safetensors", source="train", step=str(self.state.step))
         save_checkpoint(self.ema.model, self.out_dir / "ema.safetensors", source="train-ema", step=str(self.state.step))
+        self._write_summary(done, self.state.train_seconds - seconds_before)
         self._plot()
         return self.ema.model
 
+    def _evaluate(self, progress: bool) -> None:
+        """Validation metrics of the EMA model (final and prior trajectory) at this step."""
+        from model.evaluate import evaluate, module_planner
+
+        begin = self.clock()
+        result = evaluate(module_planner(self.ema.model), self.val_samples)
+        row: dict[str, float] = {"step": self.state.step, "samples": result["samples"]}
+        for r in result["rows"]:
+            if r["method"] in ("model", "prior"):
+                name = "final" if r["method"] == "model" else "prior"
+                row[f"{name}_l2_avg_{r['style']}"] = r["l2"]["avg"]
+                row[f"{name}_collision_avg_{r['style']}"] = r["collision"]["avg"]
+        self.state.evals.append(row)
+        self.eval_seconds += self.clock() - begin
+        if progress:
+            self.log(
+                f"eval step {row['step']} on {row['samples']} samples | L2 avg (UniAD) final {row['final_l2_avg_uniad']:.3f} m,"
+                f" prior {row['prior_l2_avg_uniad']:.3f} m | CR avg (UniAD) final {row['final_collision_avg_uniad']:.2f} %"
+            )
+
     def _write_logs(self) -> None:
-        rows = self.state.history
-        if not rows:
-            return
-        (self.out_dir / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-        with open(self.out_dir / "log.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+        for stem, rows in (("log", self.state.history), ("eval_log", self.state.evals)):
+            if not rows:
+                continue
+            (self.out_dir / f"{stem}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+            with open(self.out_dir / f"{stem}.csv", "w", newline="") as handle:
+                writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
+
+    def _write_summary(self, steps_now: int, seconds_now: float) -> None:
+        """``summary.json``: the run's compute (all invocations, and the last one) and its machine."""
+        tc, total_s = self.tc, self.state.train_seconds
+        summary = {
+            "finished": self.state.step >= tc.steps,
+            "steps": self.state.step,
+            "total_steps": tc.steps,
+            "batch_size": tc.batch_size,
+            "samples_seen": self.state.step * tc.batch_size,
+            "training_samples": len(self.samples),
+            "epochs": self.state.step * tc.batch_size / max(len(self.samples), 1),
+            "seconds": round(total_s, 3),
+            "minutes": round(total_s / 60.0, 2),
+            "steps_per_s": self.state.step / total_s if total_s > 0 else None,
+            "samples_per_s": self.state.step * tc.batch_size / total_s if total_s > 0 else None,
+            "last_invocation": {
+                "resumed_from_step": self.resumed_from,
+                "steps": steps_now,
+                "seconds": round(seconds_now, 3),
+                "eval_seconds": round(self.eval_seconds, 3),
+            },
+            "evaluations": len(self.state.evals),
+            "machine": machine_description(),
+        }
+        (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
     def _plot(self) -> None:
         import matplotlib
@@ -291,9 +516,11 @@ class Trainer:
 
         rows = self.state.history
         steps = [r["step"] for r in rows]
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        for key in ("total", "plan", "plan_prior", "depth"):
-            axes[0].plot(steps, _smooth([r[key] for r in rows]), label=key)
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+        for key in ("total", "plan", "plan_prior", "depth", "future"):
+            values = [r[key] for r in rows]
+            if any(v > 0 for v in values):  # log scale: terms that are off stay out
+                axes[0].plot(steps, _smooth(values), label=key)
         axes[0].set_yscale("log")
         axes[0].set_xlabel("step")
         axes[0].set_title("loss (smoothed)")
@@ -301,6 +528,15 @@ class Trainer:
         axes[1].plot(steps, [r["lr"] for r in rows])
         axes[1].set_xlabel("step")
         axes[1].set_title("learning rate")
+        evals = self.state.evals
+        if evals:
+            at = [r["step"] for r in evals]
+            for name in ("final", "prior"):
+                for style, marker in (("uniad", "o"), ("vad", "s")):
+                    axes[2].plot(at, [r[f"{name}_l2_avg_{style}"] for r in evals], marker=marker, label=f"{name} ({style})")
+            axes[2].legend()
+        axes[2].set_xlabel("step")
+        axes[2].set_title("validation L2 avg (m), EMA model")
         fig.tight_layout()
         fig.savefig(self.out_dir / "curves.png", dpi=100)
         plt.close(fig)

@@ -11,17 +11,33 @@ Frames (``docs/conventions.md``):
 
 The CAN-bus/ego vector follows the released code's 18-entry layout:
 ``[0:3]`` translation difference to the previous frame (global axes, m),
-``[3:7]`` orientation quaternion (w, x, y, z), ``[7:10]`` acceleration (m/s^2),
+``[3:7]`` orientation (see below), ``[7:10]`` acceleration (m/s^2),
 ``[10:13]`` rotation rate (rad/s), ``[13:16]`` velocity (m/s), ``[16]`` yaw (rad,
 [0, 2pi)), ``[17]`` yaw difference to the previous frame (degrees).
+
+The orientation entries ``[3:7]`` follow one of two conventions, a property of the
+model (its config's ``can_bus_rotation``, carried in the export manifest):
+
+* ``"released"``: ``[w, w, w, w]``, the quaternion's scalar part four times, with the
+  sign of the logged quaternion. The released dataset assigns a pyquaternion object to
+  the slice and numpy converts it through ``Quaternion.__float__`` (which returns w),
+  so this is what the released checkpoint was trained on.
+* ``"quaternion"``: the unit quaternion (w, x, y, z) with w >= 0 (the models trained here).
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import numpy as np
 
 CAN_BUS_DIMS = 18
 EGO_STATUS_DIMS = 9  # acceleration (3), rotation rate (3), velocity (3)
+
+CanBusRotation = Literal["released", "quaternion"]
+CAN_BUS_ROTATIONS: tuple[str, ...] = ("released", "quaternion")
+# a model whose config predates the field was trained on the true quaternion
+LEGACY_CAN_BUS_ROTATION = "quaternion"
 
 # planning frame <- ego frame: x_plan = -y_ego, y_plan = x_ego
 EGO_TO_PLANNING_2D = np.array([[0.0, -1.0], [1.0, 0.0]])
@@ -90,12 +106,67 @@ def quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def can_bus_row(ego_to_global: np.ndarray, ego_status: np.ndarray | None = None) -> np.ndarray:
-    """The absolute part of one frame's 18-vector (differences still zero)."""
+def quaternion_matrix(wxyz: np.ndarray) -> np.ndarray:
+    """Quaternion (w, x, y, z), normalised first, to a 3x3 rotation matrix."""
+    q = np.asarray(wxyz, dtype=np.float64)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def pose_from_record(translation: np.ndarray, rotation_wxyz: np.ndarray) -> np.ndarray:
+    """4x4 rigid transform from a logged (translation, rotation quaternion w x y z) pair."""
+    t = np.eye(4)
+    t[:3, :3] = quaternion_matrix(rotation_wxyz)
+    t[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return t
+
+
+def check_can_bus_rotation(rotation: str) -> str:
+    if rotation not in CAN_BUS_ROTATIONS:
+        raise ValueError(f"can_bus_rotation must be one of {list(CAN_BUS_ROTATIONS)}, got {rotation!r}")
+    return rotation
+
+
+def can_bus_orientation(rot: np.ndarray, rotation: str = "quaternion", logged_wxyz: np.ndarray | None = None) -> np.ndarray:
+    """The four orientation entries ``[3:7]`` of the CAN-bus vector for the rotation ``rot`` (3, 3).
+
+    ``logged_wxyz`` is the quaternion as logged (a nuScenes ``ego_pose`` record): under
+    ``"released"`` its scalar part, sign included, is what the released pipeline
+    repeats. Without it the sign is that of ``quaternion_wxyz`` (w >= 0): a matrix does
+    not carry the sign of the quaternion it was made from.
+    """
+    check_can_bus_rotation(rotation)
+    q = quaternion_wxyz(rot)
+    if rotation == "quaternion":
+        return q
+    w = float(q[0]) if logged_wxyz is None else float(np.asarray(logged_wxyz, dtype=np.float64)[0])
+    return np.full(4, w)
+
+
+def can_bus_row(
+    ego_to_global: np.ndarray,
+    ego_status: np.ndarray | None = None,
+    rotation: str = "quaternion",
+    logged_wxyz: np.ndarray | None = None,
+) -> np.ndarray:
+    """The absolute part of one frame's 18-vector (differences still zero).
+
+    Args:
+        ego_to_global: the ego pose the vector describes (released: the LiDAR keyframe's).
+        ego_status: (9,) acceleration, rotation rate, velocity; zeros when None.
+        rotation: the ``[3:7]`` convention, ``"released"`` or ``"quaternion"`` (module docstring).
+        logged_wxyz: the pose's rotation as logged, for the sign under ``"released"``.
+    """
     pose = np.asarray(ego_to_global, dtype=np.float64)
     row = np.zeros(CAN_BUS_DIMS, dtype=np.float64)
     row[0:3] = pose[:3, 3]
-    row[3:7] = quaternion_wxyz(pose[:3, :3])
+    row[3:7] = can_bus_orientation(pose[:3, :3], rotation, logged_wxyz)
     if ego_status is not None:
         status = np.asarray(ego_status, dtype=np.float64)
         if status.shape != (EGO_STATUS_DIMS,):
@@ -127,18 +198,24 @@ def can_bus_matrix(rows: np.ndarray, wrap_yaw: bool = True) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def command_from_future(future_offsets: np.ndarray, threshold_m: float = 2.0) -> int:
-    """Driving command from the GT future (per-step offsets, planning frame).
-
-    Released rule: final lateral position x >= 2 m -> 0 (right), x <= -2 m -> 1 (left),
-    else 2 (straight).
-    """
-    final_x = float(np.sum(np.asarray(future_offsets)[:, 0]))
-    if final_x >= threshold_m:
+def command_from_lateral(final_x_m: float, threshold_m: float = 2.0) -> int:
+    """Released rule on the final lateral position (x right, metres): x >= 2 m -> 0 (right),
+    x <= -2 m -> 1 (left), else 2 (straight)."""
+    if final_x_m >= threshold_m:
         return 0
-    if final_x <= -threshold_m:
+    if final_x_m <= -threshold_m:
         return 1
     return 2
+
+
+def command_from_future(future_offsets: np.ndarray, threshold_m: float = 2.0) -> int:
+    """Driving command from the GT future (per-step offsets, planning frame, ego origin).
+
+    The rule for data without a LiDAR calibration (the synthetic world): the released
+    thresholds applied to the ego origin's final lateral position. Logged nuScenes data
+    uses the LiDAR origin (``clients.nuscenes.replay.lidar_command``).
+    """
+    return command_from_lateral(float(np.sum(np.asarray(future_offsets)[:, 0])), threshold_m)
 
 
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])

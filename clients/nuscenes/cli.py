@@ -18,7 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-bus-dir", default=None, help="CAN-bus expansion directory (default <dataroot>/can_bus)")
     parser.add_argument("--transport", choices=("http", "ws"), default="http")
     parser.add_argument("--encoding", choices=("json", "msgpack"), default="json")
-    parser.add_argument("--image-format", choices=("jpeg", "png", "raw"), default="jpeg", help="how the resized images travel (default %(default)s)")
+    parser.add_argument("--image-format", choices=("jpeg", "png", "raw"), default="png",
+                        help="how the resized images travel (default %(default)s; png and raw are lossless, "
+                        "jpeg (q95) moves pixels by a few grey levels, docs/clients.md)")
     parser.add_argument("--max-frames", type=int, default=None, help="replay only the first N samples")
     parser.add_argument("--api-key", default=None, help="bearer token (or RESWORLD_API_KEY)")
     parser.add_argument("--timeout", type=float, default=60.0, help="per-request timeout, s (default %(default)s)")

@@ -4,17 +4,26 @@ Per keyframe (sample), following the released test pipeline (reference section 3
 
 * six cameras (the model's order), each image resized by ``W_net / W_img`` (PIL
   bicubic) and cropped to its bottom ``H_net`` rows; ``post_rot = diag(s, s, 1)``,
-  ``post_tran = (0, -top, 0)``; intrinsics are the raw ``camera_intrinsic``;
+  ``post_tran = (0, -top, 0)``; intrinsics are the raw ``camera_intrinsic``; the
+  pixels travel losslessly by default (PNG; ``raw`` also exact, ``jpeg`` q95 is not:
+  ``docs/clients.md`` gives its measured error);
 * ``ego_to_global`` is the ego pose at the first camera's (CAM_FRONT_LEFT) timestamp,
   the released code's key-ego; each camera's ``cam_to_ego`` is
   ``inv(E_key) @ E_cam @ sensor_to_ego`` (its own ego pose at its own timestamp), so
   the service rebuilds the released ``sensor2keyego`` exactly;
-* ego status (accel, rotation rate, velocity) from ``can_bus/<scene>_pose.json`` if
-  present (the first message after the sample time, as the released converter);
+* the CAN-bus vector describes the LIDAR_TOP keyframe's ego pose, sent as logged
+  (``can_bus_pose``: translation and the quaternion with its sign), as the released
+  dataset builds it; ego status (accel, rotation rate, velocity) from
+  ``can_bus/<scene>_pose.json`` if present (the first message after the sample time,
+  as the released converter);
+* the command follows the released converter: the final GT position (6 samples
+  ahead, held at the last sample past the scene end) of the **LiDAR sensor origin**
+  in the current LiDAR axes, thresholded at +-2 m (:func:`lidar_command`); a tree
+  without a LIDAR_TOP keyframe falls back to the ego-origin rule
+  (:func:`resworld.geometry.command_from_future`);
 * the ground truth is the next 6 samples' ego positions (ego pose at the sample's
   LIDAR_TOP time) in the current sample's planning frame (x right, y forward, ego
-  origin, ``resworld.geometry``), as per-step offsets; the command comes from it by
-  :func:`resworld.geometry.command_from_future` (zero-padded past the scene end).
+  origin, ``resworld.geometry``), as per-step offsets (zero past the scene end).
 
 L2 follows the metric (reference section 8.3, VAD "AVG" style): the mean of the
 per-step distances up to 1, 2 and 3 s, over samples with all 6 future steps.
@@ -31,14 +40,16 @@ from typing import Any
 import numpy as np
 
 from clients.sdk import COMMANDS, FrameResult, ModelInfo, PlanFrame, camera_input, make_frame
-from resworld.geometry import command_from_future, ego_xy_to_planning, rigid_inverse
+from resworld.geometry import command_from_future, command_from_lateral, ego_xy_to_planning, rigid_inverse
+from service.schemas import LoggedPose
 
 from .tables import NuScenesTables, can_bus_ego_status, load_can_bus_pose
 
 FUTURE_STEPS = 6
 HORIZONS_S = (1, 2, 3)
 STEP_S = 0.5
-SAMPLE_CHANNEL = "LIDAR_TOP"  # whose ego pose is "the sample's" pose (the GT's time base)
+SAMPLE_CHANNEL = "LIDAR_TOP"  # whose ego pose is "the sample's" pose (the GT's and the CAN bus's time base)
+DEFAULT_IMAGE_FORMAT = "png"  # lossless: the service sees the released pipeline's pixels bit for bit
 
 
 # --------------------------------------------------------------------------- images
@@ -71,23 +82,6 @@ def resize_crop(image: Any, out_hw: tuple[int, int]) -> tuple[np.ndarray, np.nda
 # --------------------------------------------------------------------------- frames
 
 
-@dataclass
-class ReplayFrame:
-    """One sample, ready to send, with its logged future."""
-
-    index: int
-    sample_token: str
-    timestamp: float  # seconds since the scene's first sample
-    frame: PlanFrame
-    gt_offsets: np.ndarray  # (6, 2) per-step offsets, planning frame, 0 past the scene end
-    gt_valid: np.ndarray  # (6,) bool
-    command: int
-
-    @property
-    def full_future(self) -> bool:
-        return bool(self.gt_valid.all())
-
-
 def future_offsets(current_pose: np.ndarray, future_poses: Sequence[np.ndarray], steps: int = FUTURE_STEPS) -> tuple[np.ndarray, np.ndarray]:
     """Per-step offsets (steps, 2) of the future ego positions in the current planning frame, and validity."""
     to_ego = rigid_inverse(current_pose)
@@ -101,50 +95,149 @@ def future_offsets(current_pose: np.ndarray, future_poses: Sequence[np.ndarray],
     return offsets, valid
 
 
+def lidar_command(current_lidar_to_global: np.ndarray, future_lidar_to_global: Sequence[np.ndarray], steps: int = FUTURE_STEPS, threshold_m: float = 2.0) -> int:
+    """The released converter's command: final lateral position of the LiDAR sensor origin.
+
+    ``*_lidar_to_global`` are ``E_lidar @ sensor_to_ego(LIDAR_TOP)`` of the current and
+    the following samples. The final position is the ``steps``-th future sample's, or
+    the last one's when the scene ends sooner (the converter holds it), in the current
+    LiDAR axes (x right); then :func:`resworld.geometry.command_from_lateral`.
+    """
+    future = list(future_lidar_to_global)[:steps]
+    if not future:
+        return command_from_lateral(0.0, threshold_m)
+    final = rigid_inverse(current_lidar_to_global) @ np.asarray(future[-1], dtype=np.float64)
+    return command_from_lateral(float(final[0, 3]), threshold_m)
+
+
+@dataclass
+class KeyframeInputs:
+    """One sample's model inputs as the released test pipeline builds them (before history)."""
+
+    index: int
+    sample_token: str
+    utime: int
+    pixels: np.ndarray  # (N, H, W, 3) uint8, resized and cropped
+    intrinsics: np.ndarray  # (N, 3, 3) raw camera_intrinsic
+    cam_to_ego: np.ndarray  # (N, 4, 4) camera -> key ego (released sensor2keyego of the current frame)
+    post_rot: np.ndarray  # (N, 3, 3)
+    post_tran: np.ndarray  # (N, 3)
+    ego_to_global: np.ndarray  # (4, 4) key ego (CAM_FRONT_LEFT time)
+    can_bus_pose: dict[str, list[float]]  # the LIDAR_TOP keyframe's ego_pose record: translation, rotation (w x y z)
+    ego_status: np.ndarray | None  # (9,) from the CAN-bus expansion
+    command: int
+    command_rule: str  # "lidar" (released converter) or "ego" (no LIDAR_TOP keyframe)
+    gt_offsets: np.ndarray  # (6, 2) per-step offsets, planning frame, 0 past the scene end
+    gt_valid: np.ndarray  # (6,) bool
+
+
+def keyframe_inputs(
+    tables: NuScenesTables,
+    scene_name: str,
+    cameras: Sequence[str],
+    image_hw: tuple[int, int],
+    can_bus_dir: str | Path | None = None,
+    max_frames: int | None = None,
+) -> Iterator[KeyframeInputs]:
+    """The scene's samples in time order, built lazily (one sample's images at a time)."""
+    from PIL import Image
+
+    scene = tables.scene(scene_name)
+    samples = tables.samples(scene)
+    can = load_can_bus_pose(can_bus_dir if can_bus_dir is not None else tables.dataroot / "can_bus", scene_name)
+    data = [tables.keyframe_data(s) for s in samples]
+    for i, sd in enumerate(data):
+        missing = [c for c in cameras if c not in sd]
+        if missing:
+            raise ValueError(f"sample {samples[i]['token']} has no keyframe {missing[0]} image")
+    has_lidar = all(SAMPLE_CHANNEL in sd for sd in data)
+
+    def sample_sd(j: int) -> dict[str, Any]:
+        return data[j].get(SAMPLE_CHANNEL) or data[j][cameras[0]]
+
+    def lidar_to_global(j: int) -> np.ndarray:
+        return tables.ego_pose(data[j][SAMPLE_CHANNEL]) @ tables.sensor_to_ego(data[j][SAMPLE_CHANNEL])
+
+    count = len(samples) if max_frames is None else min(len(samples), max_frames)
+    for i in range(count):
+        sample, sd = samples[i], data[i]
+        key_pose = tables.ego_pose(sd[cameras[0]])
+        to_key = rigid_inverse(key_pose)
+        per_cam = []
+        for name in cameras:
+            cam_sd = sd[name]
+            with Image.open(tables.dataroot / cam_sd["filename"]) as img:
+                pixels, post_rot, post_tran = resize_crop(img, image_hw)
+            cam_to_key = to_key @ tables.ego_pose(cam_sd) @ tables.sensor_to_ego(cam_sd)
+            per_cam.append((pixels, tables.intrinsics(cam_sd), cam_to_key, post_rot, post_tran))
+        pixels, intrinsics, cam_to_key, post_rot, post_tran = (np.stack(x) for x in zip(*per_cam))
+        future = range(i + 1, min(i + 1 + FUTURE_STEPS, len(samples)))
+        offsets, valid = future_offsets(tables.ego_pose(sample_sd(i)), [tables.ego_pose(sample_sd(j)) for j in future])
+        if has_lidar:
+            command, rule = lidar_command(lidar_to_global(i), [lidar_to_global(j) for j in future]), "lidar"
+        else:
+            command, rule = command_from_future(offsets), "ego"
+        record = tables.ego_pose_record(sample_sd(i))
+        yield KeyframeInputs(
+            index=i,
+            sample_token=sample["token"],
+            utime=int(sample["timestamp"]),
+            pixels=pixels,
+            intrinsics=intrinsics,
+            cam_to_ego=cam_to_key,
+            post_rot=post_rot,
+            post_tran=post_tran,
+            ego_to_global=key_pose,
+            can_bus_pose={"translation": [float(v) for v in record["translation"]], "rotation": [float(v) for v in record["rotation"]]},
+            ego_status=can_bus_ego_status(can, sample["timestamp"]),
+            command=command,
+            command_rule=rule,
+            gt_offsets=offsets,
+            gt_valid=valid,
+        )
+
+
+@dataclass
+class ReplayFrame:
+    """One sample, ready to send, with its logged future."""
+
+    index: int
+    sample_token: str
+    timestamp: float  # seconds since the scene's first sample
+    frame: PlanFrame
+    gt_offsets: np.ndarray  # (6, 2) per-step offsets, planning frame, 0 past the scene end
+    gt_valid: np.ndarray  # (6,) bool
+    command: int
+    command_rule: str = "lidar"
+
+    @property
+    def full_future(self) -> bool:
+        return bool(self.gt_valid.all())
+
+
 def scene_frames(
     tables: NuScenesTables,
     scene_name: str,
     info: ModelInfo,
     session_id: str,
     can_bus_dir: str | Path | None = None,
-    image_format: str = "jpeg",
+    image_format: str = DEFAULT_IMAGE_FORMAT,
     quality: int = 95,
     max_frames: int | None = None,
 ) -> Iterator[ReplayFrame]:
     """The scene's samples as request frames for the model ``info`` describes (built lazily)."""
-    from PIL import Image
-
-    scene = tables.scene(scene_name)
-    samples = tables.samples(scene)
-    can = load_can_bus_pose(can_bus_dir if can_bus_dir is not None else tables.dataroot / "can_bus", scene_name)
-    out_hw = (int(info.image_height), int(info.image_width))
-    data = [tables.keyframe_data(s) for s in samples]
-    for i, sd in enumerate(data):
-        missing = [c for c in info.cameras if c not in sd]
-        if missing:
-            raise ValueError(f"sample {samples[i]['token']} has no keyframe {missing[0]} image")
-
-    def sample_pose(j: int) -> np.ndarray:
-        return tables.ego_pose(data[j].get(SAMPLE_CHANNEL) or data[j][info.cameras[0]])
-
-    t0 = samples[0]["timestamp"]
-    count = len(samples) if max_frames is None else min(len(samples), max_frames)
-    for i in range(count):
-        sample, sd = samples[i], data[i]
-        key_pose = tables.ego_pose(sd[info.cameras[0]])
-        to_key = rigid_inverse(key_pose)
-        cams = {}
-        for name in info.cameras:
-            cam_sd = sd[name]
-            with Image.open(tables.dataroot / cam_sd["filename"]) as img:
-                pixels, post_rot, post_tran = resize_crop(img, out_hw)
-            cam_to_key = to_key @ tables.ego_pose(cam_sd) @ tables.sensor_to_ego(cam_sd)
-            cams[name] = camera_input(pixels, tables.intrinsics(cam_sd), cam_to_key, post_rot, post_tran, image_format, quality)
-        offsets, valid = future_offsets(sample_pose(i), [sample_pose(j) for j in range(i + 1, min(i + 1 + FUTURE_STEPS, len(samples)))])
-        command = command_from_future(offsets)
-        ts = (sample["timestamp"] - t0) / 1e6
-        frame = make_frame(session_id, ts, command, key_pose, cams, can_bus_ego_status(can, sample["timestamp"]), reset=i == 0)
-        yield ReplayFrame(i, sample["token"], ts, frame, offsets, valid, command)
+    t0 = None
+    hw = (int(info.image_height), int(info.image_width))
+    for k in keyframe_inputs(tables, scene_name, list(info.cameras), hw, can_bus_dir, max_frames):
+        t0 = k.utime if t0 is None else t0
+        cams = {
+            name: camera_input(k.pixels[n], k.intrinsics[n], k.cam_to_ego[n], k.post_rot[n], k.post_tran[n], image_format, quality)
+            for n, name in enumerate(info.cameras)
+        }
+        ts = (k.utime - t0) / 1e6
+        frame = make_frame(session_id, ts, k.command, k.ego_to_global, cams, k.ego_status, reset=k.index == 0)
+        frame = frame.model_copy(update={"can_bus_pose": LoggedPose(**k.can_bus_pose)})
+        yield ReplayFrame(k.index, k.sample_token, ts, frame, k.gt_offsets, k.gt_valid, k.command, k.command_rule)
 
 
 # --------------------------------------------------------------------------- metric
@@ -221,7 +314,7 @@ def replay(
     scene_name: str,
     transport: str = "http",
     can_bus_dir: str | Path | None = None,
-    image_format: str = "jpeg",
+    image_format: str = DEFAULT_IMAGE_FORMAT,
     max_frames: int | None = None,
     session_id: str | None = None,
     keep_session: bool = False,

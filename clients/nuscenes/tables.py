@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from resworld import geometry
+
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")
 
 
@@ -28,22 +30,12 @@ class NuScenesFormatError(ValueError):
 
 def quaternion_matrix(wxyz: Any) -> np.ndarray:
     """Unit quaternion (w, x, y, z) to a 3x3 rotation matrix (normalised first)."""
-    w, x, y, z = np.asarray(wxyz, dtype=np.float64) / np.linalg.norm(wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return geometry.quaternion_matrix(wxyz)
 
 
 def transform(translation: Any, rotation_wxyz: Any) -> np.ndarray:
     """4x4 rigid transform from a nuScenes (translation, rotation) record pair."""
-    t = np.eye(4)
-    t[:3, :3] = quaternion_matrix(rotation_wxyz)
-    t[:3, 3] = np.asarray(translation, dtype=np.float64)
-    return t
+    return geometry.pose_from_record(translation, rotation_wxyz)
 
 
 class NuScenesTables:
@@ -110,6 +102,10 @@ class NuScenesTables:
         """Ego-to-global 4x4 at the sample_data's timestamp."""
         pose = self.get("ego_pose", sample_data["ego_pose_token"])
         return transform(pose["translation"], pose["rotation"])
+
+    def ego_pose_record(self, sample_data: dict[str, Any]) -> dict[str, Any]:
+        """The raw ``ego_pose`` record (translation, rotation w x y z as logged, timestamp)."""
+        return self.get("ego_pose", sample_data["ego_pose_token"])
 
     def sensor_to_ego(self, sample_data: dict[str, Any]) -> np.ndarray:
         calib = self.get("calibrated_sensor", sample_data["calibrated_sensor_token"])

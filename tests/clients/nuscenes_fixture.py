@@ -71,6 +71,29 @@ class Fixture:
     can_bus: list[dict] = field(default_factory=list)
 
 
+def rotation_from_quaternion(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """(w, x, y, z) -> 3x3, written out here so that tests need not lean on resworld.geometry."""
+    n = float(np.sqrt(w * w + x * x + y * y + z * z))
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def lidar_lateral(drive: "Drive", t_now: float, t_then: float) -> float:
+    """Lateral position (LiDAR x, right) of the LiDAR origin at ``t_then`` in the LiDAR frame at ``t_now``.
+
+    What the released converter thresholds for the command, from the analytic drive.
+    """
+    lidar_to_ego = np.eye(4)
+    lidar_to_ego[:3, :3] = rotation_from_quaternion(*RIG["LIDAR_TOP"][1])
+    lidar_to_ego[:3, 3] = RIG["LIDAR_TOP"][0]
+    origin_then = drive.pose(t_then) @ lidar_to_ego @ np.array([0.0, 0.0, 0.0, 1.0])
+    return float(np.linalg.solve(drive.pose(t_now) @ lidar_to_ego, origin_then)[0])
+
+
 def _quat_wxyz(yaw: float) -> list[float]:
     return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
@@ -83,7 +106,13 @@ def write_fixture(
     version: str = "v1.0-mini",
     with_can_bus: bool = True,
     seed: int = 0,
+    negate_ego_rotation: bool = False,
 ) -> Fixture:
+    """Write the tree under ``root``.
+
+    ``negate_ego_rotation`` logs every ego_pose quaternion as -q: the same rotation with
+    w < 0, as logs may hold it (the released CAN-bus [3:7] keeps that sign).
+    """
     root = Path(root)
     drive = drive or Drive()
     rng = np.random.default_rng(seed)
@@ -109,7 +138,8 @@ def write_fixture(
         pose = drive.pose((utime - T0_US) / 1e6)
         yaw = float(np.arctan2(pose[1, 0], pose[0, 0]))
         t = token()
-        tables["ego_pose"].append({"token": t, "timestamp": utime, "rotation": _quat_wxyz(yaw), "translation": pose[:3, 3].tolist()})
+        rotation = [-q for q in _quat_wxyz(yaw)] if negate_ego_rotation else _quat_wxyz(yaw)
+        tables["ego_pose"].append({"token": t, "timestamp": utime, "rotation": rotation, "translation": pose[:3, 3].tolist()})
         return t
 
     def image(path: Path) -> None:

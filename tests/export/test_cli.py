@@ -13,7 +13,7 @@ import torch
 from export import specs
 from export.manifest import MANIFEST_NAME, sha256_file
 from export.runtime import load_model
-from model.checkpoint import save_checkpoint
+from model.checkpoint import load_checkpoint, save_checkpoint, state_dict_sha256
 from model.config import get_config
 from model.network import ResWorld
 from resworld.cli import main
@@ -38,7 +38,8 @@ def test_checkpoint_to_opset_17_decomposed_project(checkpoint, tmp_path, capsys)
     manifest = json.loads((out / MANIFEST_NAME).read_text())
     assert (manifest["opset"], manifest["exporter"], manifest["deform_op"]) == (17, "torchscript", "decomposed")
     assert manifest["temporal_mode"] == "project" and manifest["trained"] is True
-    assert manifest["weights_sha256"] == sha256_file(checkpoint)
+    assert manifest["weights_file_sha256"] == sha256_file(checkpoint)
+    assert manifest["state_dict_sha256"] == state_dict_sha256(load_checkpoint(checkpoint)[1].state_dict())
     assert manifest["weights_source"] == "checkpoint tiny.safetensors"
     head = manifest["graphs"]["head"]
     assert [t["name"] for t in head["inputs"]] == ["bev", "can_bus", "command"]
@@ -82,7 +83,7 @@ def test_a_failed_validation_exits_1_without_manifest(tmp_path, capsys, monkeypa
     argv = ["export", "--config", "tiny", "--random-init", "--out", str(out), "--opset", "17"]
     assert main(argv) == 1
     err = capsys.readouterr().err
-    assert "ParityError" in err and "image_stage.frustum" in err and "no manifest written" in err
+    assert "ToleranceError" in err and "image_stage.frustum" in err and "no manifest written" in err
     assert not (out / MANIFEST_NAME).exists()
 
 

@@ -18,7 +18,7 @@ from model.config import ResWorldConfig
 
 def test_every_field_is_filled(tiny_export):
     m, cfg = tiny_export.manifest, tiny_export.cfg
-    assert m.model_name == "resworld-tiny" and m.model_version.endswith(m.weights_sha256[:12])
+    assert m.model_name == "resworld-tiny" and m.model_version.endswith(m.state_dict_sha256[:12])
     assert ResWorldConfig.from_dict(m.config) == cfg and m.config == json.loads(cfg.to_json())
     assert m.config["flags"]["temporal_mode"] == m.temporal_mode == "warp"
     assert (m.num_frames, m.history_spacing_s, m.history_tolerance_s, m.step_s) == (3, 0.5, 0.15, 0.5)
@@ -26,7 +26,8 @@ def test_every_field_is_filled(tiny_export):
     assert m.normalisation["mean"] == list(cfg.image.mean) and m.normalisation["bgr"] is True
     assert set(m.conventions) >= {"ego_frame", "planning_frame", "trajectory", "frames", "commands"}
     assert (m.opset, m.deform_op, m.exporter, m.custom_ops) == (18, "gridsample", "dynamo", None)
-    assert m.weights_sha256 == state_dict_sha256(tiny_export.model.state_dict())
+    assert m.state_dict_sha256 == state_dict_sha256(tiny_export.model.state_dict())
+    assert m.weights_file_sha256 is None  # a random init has no file
     assert m.weights_source == "random-init seed 0" and m.trained is False
     assert set(m.versions) >= {"torch", "onnx", "onnxruntime", "onnxscript"}
     for name, spec in specs.graph_specs(cfg).items():
@@ -49,6 +50,20 @@ def test_a_manifest_without_newer_fields_still_loads(tiny_export):
     data = tiny_export.manifest.to_dict()
     del data["exporter"]  # manifests written before the field existed
     assert Manifest.from_dict(data).exporter == "dynamo"
+
+
+@pytest.mark.parametrize(
+    "source,state_dict_hash,file_hash",
+    [("random-init seed 0", "legacy", None), ("checkpoint tiny.safetensors", None, "legacy")],
+)
+def test_a_manifest_with_the_single_weights_hash_still_loads(tiny_export, source, state_dict_hash, file_hash):
+    """Before the split, ``weights_sha256`` held the file hash for checkpoint exports, the state_dict hash otherwise."""
+    data = tiny_export.manifest.to_dict()
+    del data["state_dict_sha256"], data["weights_file_sha256"]
+    data.update(weights_sha256="legacy", weights_source=source)
+    loaded = Manifest.from_dict(data)
+    assert (loaded.state_dict_sha256, loaded.weights_file_sha256) == (state_dict_hash, file_hash)
+    assert "weights_sha256" not in loaded.to_dict()
 
 
 @pytest.fixture

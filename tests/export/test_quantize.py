@@ -10,7 +10,7 @@ import onnx
 import pytest
 
 from export.manifest import GRAPH_NAMES, Manifest, sha256_file
-from export.quantize import QuantizeOptions, quantize_model, render_dataset
+from export.quantize import QuantizeOptions, Recipe, quantize_model, render_dataset
 from export.runtime import RuntimeOptions, load_model
 
 SMALL = QuantizeOptions(calibration_samples=2, held_out_samples=2, scenes=2, frames_per_scene=8, threads=1)
@@ -54,6 +54,7 @@ def test_the_new_manifest_verifies_and_records_recipe_and_cost(tiny_export, int8
     assert loaded.model_version == tiny_export.manifest.model_version + "+int8"
     q = loaded.quantization
     assert q["op_types"] == ["Conv"] and q["source_model_hash"] == tiny_export.manifest.model_hash
+    assert q["quant_format"] == "qdq" and q["calibrate_method"] == "minmax" and "MinMax ranges" in q["recipe"]
     assert "2 samples of the train split" in q["calibration"]
     cost = loaded.parity["int8_vs_fp32"]
     assert cost["held_out_samples"] == 2
@@ -116,3 +117,43 @@ def test_cli_exit_codes(tiny_export, tmp_path):
     assert main(["quantize", "--model-dir", str(tiny_export.model_dir), "--out", str(tmp_path / "o"), "--graphs", "nope"]) == 2
     assert main(["quantize", "--model-dir", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
     assert set(GRAPH_NAMES) >= set(QuantizeOptions().graphs)
+
+
+# --------------------------------------------------------------------------- recipes
+
+
+@pytest.mark.parametrize(
+    "recipe, field",
+    [
+        (Recipe(quant_format="int4"), "quant_format"),
+        (Recipe(calibrate_method="mse"), "calibrate_method"),
+        (Recipe(op_types=()), "op_types"),
+    ],
+)
+def test_bad_recipes_are_refused_naming_the_field(recipe, field):
+    with pytest.raises(ValueError, match=field):
+        QuantizeOptions(recipe=recipe).check()
+
+
+def test_recipe_round_trips_and_says_what_it_is():
+    recipe = Recipe(quant_format="qoperator", calibrate_method="percentile", exclude_nodes=("node_conv2d",))
+    assert Recipe.from_dict(recipe.to_dict()) == recipe
+    assert Recipe.from_dict({}) == Recipe()
+    assert "QOperator" in recipe.describe() and "percentile" in recipe.describe() and "1 nodes kept fp32" in recipe.describe()
+
+
+def test_qoperator_writes_qlinearconv_and_excluded_nodes_stay_fp32(tiny_export, dataset, tmp_path):
+    from export.quantize import quantize_graph, record_feeds, split_samples
+
+    m = tiny_export.manifest
+    calib, _ = split_samples(dataset, m, SMALL)
+    fp32 = load_model(tiny_export.model_dir, RuntimeOptions(intra_op_threads=1))
+    feeds = record_feeds(fp32.run, m.config, calib[:1])["bev_stage"]
+    src = tiny_export.model_dir / m.graphs["bev_stage"].file
+    convs = [n.name for n in onnx.load(str(src)).graph.node if n.op_type == "Conv"]
+    dst = tmp_path / "bev_stage.onnx"
+    quantize_graph(src, dst, feeds, Recipe(quant_format="qoperator", exclude_nodes=(convs[0],)))
+    ops = _ops(dst)
+    # every convolution but the excluded one became QLinearConv
+    assert ops.count("QLinearConv") == len(convs) - 1 and ops.count("Conv") == 1
+    assert "DequantizeLinear" in ops and "QuantizeLinear" in ops  # at the int8 region's borders

@@ -8,9 +8,12 @@ import sys
 
 import pytest
 import torch
+from safetensors.torch import save_file
 
 from model.checkpoint import (
+    FORMAT,
     CheckpointError,
+    CheckpointMismatchError,
     convert_authors_checkpoint,
     load_checkpoint,
     read_authors_checkpoint,
@@ -128,6 +131,33 @@ def test_safetensors_round_trip_keeps_config_and_weights(tmp_path):
     assert cfg2 == cfg and isinstance(cfg2, ResWorldConfig)
     for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), k
+
+
+def test_load_lists_every_missing_unexpected_and_misshaped_key(tmp_path):
+    torch.manual_seed(1)
+    model = ResWorld(get_config("tiny"))
+    good = save_checkpoint(model, tmp_path / "good.safetensors")
+    _, loaded = load_checkpoint(good)
+    assert torch.equal(loaded.state_dict()["pts_bbox_head.way_point.weight"], model.state_dict()["pts_bbox_head.way_point.weight"])
+
+    tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
+    del tensors["pts_bbox_head.way_point.weight"]
+    tensors["pts_bbox_head.extra.weight"] = torch.zeros(3)
+    shape = tuple(tensors["img_neck.fpn_convs.0.conv.bias"].shape)
+    tensors["img_neck.fpn_convs.0.conv.bias"] = torch.zeros(shape[0] + 1)
+    bad = tmp_path / "bad.safetensors"
+    save_file(tensors, str(bad), metadata={"format": FORMAT, "config": model.cfg.to_json()})
+    with pytest.raises(CheckpointMismatchError) as err:
+        load_checkpoint(bad)
+    report = err.value.report
+    assert report.missing == ["pts_bbox_head.way_point.weight"]
+    assert report.unexpected == ["pts_bbox_head.extra.weight"]
+    assert report.mismatched == [("img_neck.fpn_convs.0.conv.bias", (shape[0] + 1,), shape)]
+    text = str(err.value)
+    assert "missing    pts_bbox_head.way_point.weight" in text
+    assert "unexpected pts_bbox_head.extra.weight" in text
+    assert f"mis-shaped img_neck.fpn_convs.0.conv.bias: checkpoint [{shape[0] + 1}] vs model [{shape[0]}]" in text
+    assert isinstance(err.value, CheckpointError)
 
 
 def test_model_info_cli_json():

@@ -1,4 +1,5 @@
-"""Evaluation: the ONNX and PyTorch paths agree; the JSON has the documented layout."""
+"""Evaluation: the ONNX and PyTorch paths agree; the JSON has the documented layout, with the
+prior trajectory as its own row; training runs from the command line (future supervision)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from clients.world import RenderConfig, SynthDataset, write_dataset
 from model.checkpoint import save_checkpoint
 from model.config import get_config
 from model.data import SampleTable
-from model.evaluate import evaluate, load_planner
+from model.evaluate import INPUT_KEYS, evaluate, load_planner, markdown_table, refinement_gain
 from model.network import ResWorld
 
 
@@ -58,8 +59,9 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
     )  # fmt: skip
     result = json.loads(out.read_text())
     assert {(r["method"], r["style"]) for r in result["rows"]} == {
-        (m, s) for m in ("model", "constant_velocity", "stationary") for s in ("uniad", "vad")
+        (m, s) for m in ("model", "prior", "constant_velocity", "stationary") for s in ("uniad", "vad")
     }
+    assert [r["method"] for r in result["rows"]][::2] == ["model", "prior", "constant_velocity", "stationary"]
     for row in result["rows"]:
         assert set(row["l2"]) == set(row["collision"]) == {"1s", "2s", "3s", "avg"}
         assert all(np.isfinite(v) and v >= 0 for v in row["l2"].values())
@@ -81,3 +83,62 @@ def test_ablation_cli_trains_and_tabulates_variants(small_world, tmp_path):
     baseline = result["rows"][0]  # no FGTR: the final trajectory is the prior
     assert baseline["final_uniad"]["l2_avg"] == baseline["prior_uniad"]["l2_avg"]
     assert (tmp_path / "full-future" / "ema.safetensors").is_file() and (tmp_path / "ablation.md").is_file()
+
+
+def test_prior_row_is_computed_from_the_prior_trajectory(small_world):
+    root, cfg = small_world
+    samples = SampleTable(SynthDataset(root / "data"), None, cfg.num_frames - 1, require_future=True)
+    by_input = {s["images"].tobytes(): s for s in samples}
+
+    def planner(batch):
+        # final = the GT (commanded mode), prior = standing still: the rows must follow
+        gt = np.stack([by_input[img.tobytes()]["gt_future"] for img in batch["images"]])
+        final = np.repeat(gt[:, None], 3, axis=1)
+        assert set(batch) == set(INPUT_KEYS)
+        return {"final_trajectory": final, "prior_trajectory": np.zeros_like(final)}
+
+    rows = {(r["method"], r["style"]): r for r in evaluate(planner, samples)["rows"]}
+    for style in ("uniad", "vad"):
+        assert all(v == 0.0 for v in rows[("model", style)]["l2"].values())
+        assert rows[("prior", style)]["l2"] == rows[("stationary", style)]["l2"]
+        assert rows[("prior", style)]["collision"] == rows[("stationary", style)]["collision"]
+    # a planner that gives only the final trajectory has no prior row
+    only_final = evaluate(lambda batch: planner(batch)["final_trajectory"], samples)
+    assert "prior" not in {r["method"] for r in only_final["rows"]} and refinement_gain(only_final) is None
+
+
+def test_model_rows_differ_where_the_refinement_changes_the_plan(small_world):
+    root, cfg = small_world
+    samples = SampleTable(SynthDataset(root / "data"), None, cfg.num_frames - 1, require_future=True)
+    planner, _ = load_planner(root / "tiny.safetensors")
+    result = evaluate(planner, samples)
+    rows = {(r["method"], r["style"]): r for r in result["rows"]}
+    batch = {k: np.stack([np.asarray(samples[i][k]) for i in range(2)]) for k in INPUT_KEYS}
+    out = planner(batch)
+    assert not np.allclose(out["final_trajectory"], out["prior_trajectory"])  # the random refinement moves the plan
+    assert rows[("model", "uniad")]["l2"] != rows[("prior", "uniad")]["l2"]
+    gain = refinement_gain(result)
+    assert gain["final_l2_avg"] == rows[("model", "uniad")]["l2"]["avg"] and gain["prior_l2_avg"] == rows[("prior", "uniad")]["l2"]["avg"]
+    assert "Refinement (model against its own prior" in markdown_table(result)
+
+
+def test_train_cli_runs_future_supervision_resumes_and_refuses_another_recipe(small_world, tmp_path):
+    root, _ = small_world
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "resworld.cli", "train", "--data", str(root / "data"), "--out", str(out),
+           "--steps", "3", "--batch-size", "2", "--future-supervision", "--log-every", "1",
+           "--eval-every", "2", "--eval-samples", "3", "--threads", "2"]  # fmt: skip
+    first = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    assert "step 3/3 (100.0 %)" in first.stdout and "eval step 2 on 3 samples" in first.stdout
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 3 and all(r["future"] > 0 for r in log)
+    assert [json.loads(line)["step"] for line in (out / "eval_log.jsonl").read_text().splitlines()] == [2, 3]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 3 and summary["samples_seen"] == 6 and summary["finished"] is True
+    run = json.loads((out / "run.json").read_text())
+    assert run["model_config"]["flags"]["future_supervision"] is True
+    assert (out / "curves.png").is_file() and (out / "eval.json").is_file()
+    again = subprocess.run(cmd + ["--no-eval"], check=True, capture_output=True, text=True)
+    assert f"resuming {out} at step 3/3" in again.stdout
+    other = subprocess.run(cmd + ["--lr", "0.0005"], capture_output=True, text=True)
+    assert other.returncode == 2 and "train_config.lr: 0.001 -> 0.0005" in other.stderr and "--fresh" in other.stderr

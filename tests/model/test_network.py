@@ -58,6 +58,43 @@ def test_stage_composition_is_bit_exact(tiny):
     assert torch.equal(staged.final_trajectory, offline.final_trajectory)
 
 
+RELEASED_PREFIXES = {
+    "img_backbone", "img_neck", "img_view_transformer", "pre_process_net",
+    "img_bev_encoder_backbone", "img_bev_encoder_neck", "pts_bbox_head",
+}  # fmt: skip
+
+
+def test_stages_are_views_under_plain_module_machinery():
+    """Stage views share the model's submodules; .to/.train/.eval/.parameters/state_dict are nn.Module's own."""
+    torch.manual_seed(0)
+    model = ResWorld(get_config("tiny"))
+    params = list(model.parameters())
+    assert len(params) == len({id(p) for p in params})  # each parameter once
+    keys = list(model.state_dict())
+    assert {k.split(".")[0] for k in keys} == RELEASED_PREFIXES  # stage constants add no entries
+    assert sum(p.numel() for p in params) == sum(
+        v.numel() for k, v in model.state_dict().items() if v.is_floating_point() and "running_" not in k
+    )
+
+    image, bev = model.image_stage, model.bev_stage
+    model_params = {id(p) for p in params}
+    assert {id(p) for p in image.parameters()} | {id(p) for p in bev.parameters()} <= model_params
+    assert image.img_backbone is model.img_backbone and bev.img_bev_encoder_neck is model.img_bev_encoder_neck
+    assert {id(p) for p in image.parameters()}.isdisjoint({id(p) for p in bev.parameters()})
+
+    model.eval()
+    assert not model.image_stage.training and not model.bev_stage.training
+    assert not any(m.training for m in model.modules())
+    model.train()
+    assert model.image_stage.training and all(m.training for m in model.bev_stage.modules())
+
+    model.to(torch.float64)  # nn.Module._apply, unmodified: moves the stages' constants too
+    image, bev = model.image_stage, model.bev_stage
+    assert image.normalise.mean.dtype == torch.float64 and bev.grid.points.dtype == torch.float64
+    assert image.img_neck.fpn_convs[0].conv.weight.dtype == torch.float64
+    assert list(model.state_dict()) == keys
+
+
 def test_gradient_reaches_every_part():
     torch.manual_seed(0)
     cfg = get_config("tiny")
@@ -126,7 +163,6 @@ def test_frame_order_matters():
     assert not torch.allclose(a.final_trajectory, b.final_trajectory)
 
 
-@pytest.mark.slow
 def test_official_forward_runs():
     torch.manual_seed(0)
     cfg = get_config("official")
@@ -137,3 +173,26 @@ def test_official_forward_runs():
     assert out.final_trajectory.shape == (1, 3, 6, 2)
     assert out.bev_future.shape == (1, 256, 100, 100)
     assert all(torch.isfinite(t).all() for t in out)
+
+
+def test_residual_refinement_adds_the_mlp_output_to_the_prior():
+    """Flag on: same state_dict keys, final = prior + (what the released design would output)."""
+    cfg = get_config("tiny")
+    x = to_torch(make_inputs(cfg, batch=2, seed=3))
+    torch.manual_seed(0)
+    released = ResWorld(cfg).eval()
+    torch.manual_seed(0)
+    residual = ResWorld(cfg.replace(flags__residual_refinement=True)).eval()
+    assert residual.state_dict().keys() == released.state_dict().keys()
+    # a fresh flagged model starts from final = prior: its correction layer is zero
+    with torch.no_grad():
+        start = residual(**x)
+    assert torch.equal(start.final_trajectory, start.prior_trajectory)
+    residual.load_state_dict(released.state_dict())
+    with torch.no_grad():
+        a, b = released(**x), residual(**x)
+    assert torch.equal(a.prior_trajectory, b.prior_trajectory)
+    assert not torch.allclose(b.final_trajectory, b.prior_trajectory)
+    torch.testing.assert_close(b.final_trajectory, b.prior_trajectory + a.final_trajectory, rtol=0, atol=1e-6)
+    # the released flags keep it off
+    assert not get_config("official").flags.residual_refinement and not cfg.flags.residual_refinement

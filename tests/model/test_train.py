@@ -1,4 +1,5 @@
-"""Training: loss goes down, checkpoints load, EMA is right, resume is exact."""
+"""Training: loss goes down, checkpoints load, EMA is right, resume is exact and checked,
+progress lines, evaluation curves and the compute summary."""
 
 from __future__ import annotations
 
@@ -6,9 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+import json
+import os
+import re
+
 from model.checkpoint import load_checkpoint
 from model.config import get_config
-from model.train import EMA, TrainConfig, Trainer
+from model.train import EMA, ResumeMismatchError, TrainConfig, Trainer, format_duration, progress_line
 from tests.conftest import make_inputs
 
 
@@ -25,6 +30,9 @@ def small_samples(n: int = 4) -> list[dict]:
         s["gt_future"] = np.tile([[0.2, 2.5]], (6, 1)).astype(np.float32)
         s["gt_valid"] = np.ones(6, bool)
         s["depth"] = np.random.default_rng(i).uniform(0, 40, (6, 32, 64)).astype(np.float32)
+        # one vehicle 6 m ahead for the collision metric of the evaluations during training
+        s["agent_boxes"] = np.tile([[[0.0, 6.0, 4.5, 1.9, np.pi / 2]]], (6, 1, 1))
+        s["agent_valid"] = np.ones((6, 1), bool)
         out.append(s)
     return out
 
@@ -63,22 +71,98 @@ def test_ema_update_formula():
             assert torch.equal(value, src), key
 
 
+class TickingClock:
+    """A clock that advances a fixed amount on every reading."""
+
+    def __init__(self, tick: float = 0.25):
+        self.now, self.tick = 0.0, tick
+
+    def __call__(self) -> float:
+        self.now += self.tick
+        return self.now
+
+
 def test_resume_gives_the_same_result_as_not_stopping(tmp_path):
     cfg = small_cfg()
     samples = small_samples(3)
-    tc = TrainConfig(steps=4, batch_size=2, warmup_steps=1, checkpoint_every=100, ema_ramp=1.0)
-    straight = Trainer(cfg, tc, samples, tmp_path / "a")
+    val = small_samples(2)
+    tc = TrainConfig(steps=4, batch_size=2, warmup_steps=1, checkpoint_every=100, ema_ramp=1.0, eval_every=1, eval_samples=0)
+    straight = Trainer(cfg, tc, samples, tmp_path / "a", val_samples=val, clock=TickingClock())
     straight.run(progress=False)
-    paused = Trainer(cfg, tc, samples, tmp_path / "b")
+    paused = Trainer(cfg, tc, samples, tmp_path / "b", val_samples=val, clock=TickingClock())
     paused.run(progress=False, stop_at=2)
-    resumed = Trainer(cfg, tc, samples, tmp_path / "b")
-    assert resumed.state.step == 2
-    resumed.run(progress=False)
+    first = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert first["finished"] is False and first["steps"] == 2
+    lines: list[str] = []
+    resumed = Trainer(cfg, tc, samples, tmp_path / "b", val_samples=val, clock=TickingClock(), log=lines.append)
+    assert resumed.state.step == 2 and resumed.resumed_from == 2
+    resumed.run(progress=True)
+    assert lines[0] == f"resuming {tmp_path / 'b'} at step 2/4"
     for (k, a), (_, b) in zip(straight.model.state_dict().items(), resumed.model.state_dict().items()):
         assert torch.equal(a, b), k
     for (k, a), (_, b) in zip(straight.ema.model.state_dict().items(), resumed.ema.model.state_dict().items()):
         assert torch.equal(a, b), k
     assert [r["total"] for r in straight.state.history] == [r["total"] for r in resumed.state.history]
+    # the evaluation curve of the resumed run is the uninterrupted one's, step for step
+    assert [r["step"] for r in resumed.state.evals] == [1, 2, 3, 4]
+    assert straight.state.evals == resumed.state.evals
+    logged = [json.loads(line) for line in (tmp_path / "b" / "eval_log.jsonl").read_text().splitlines()]
+    assert logged == resumed.state.evals
+    header = (tmp_path / "b" / "eval_log.csv").read_text().splitlines()[0].split(",")
+    assert {"step", "final_l2_avg_uniad", "prior_l2_avg_uniad", "final_collision_avg_vad"} <= set(header)
+    # the compute of both invocations adds up in the summary
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["steps"] == 4 and summary["samples_seen"] == 8 and summary["last_invocation"]["steps"] == 2
+    assert summary["last_invocation"]["resumed_from_step"] == 2
+    assert summary["finished"] is True and summary["last_invocation"]["seconds"] > 0
+    assert summary["seconds"] == pytest.approx(first["seconds"] + summary["last_invocation"]["seconds"])
+
+
+def test_a_run_directory_with_another_configuration_is_refused_or_started_over(tmp_path):
+    cfg = small_cfg()
+    samples = small_samples(2)
+    tc = TrainConfig(steps=3, batch_size=2, warmup_steps=0, ema_ramp=1.0)
+    Trainer(cfg, tc, samples, tmp_path).run(progress=False, stop_at=1)
+    with pytest.raises(ResumeMismatchError, match=r"train_config\.lr: 0\.001 -> 0\.0005.*--fresh"):
+        Trainer(cfg, TrainConfig(steps=3, batch_size=2, warmup_steps=0, ema_ramp=1.0, lr=5e-4), samples, tmp_path)
+    with pytest.raises(ResumeMismatchError, match=r"model_config\.flags\.residual_refinement: False -> True"):
+        Trainer(cfg.replace(flags__residual_refinement=True), tc, samples, tmp_path)
+    with pytest.raises(ResumeMismatchError, match=r"samples: 2 -> 3"):
+        Trainer(cfg, tc, small_samples(3), tmp_path)
+    # settings that only change how a run is watched do not make it another run
+    watched = Trainer(cfg, TrainConfig(steps=3, batch_size=2, warmup_steps=0, ema_ramp=1.0, log_every=1, checkpoint_every=7), samples, tmp_path)
+    assert watched.state.step == 1
+    fresh = Trainer(cfg, TrainConfig(steps=3, batch_size=2, warmup_steps=0, ema_ramp=1.0, lr=5e-4), samples, tmp_path, fresh=True)
+    assert fresh.state.step == 0 and fresh.resumed_from is None and not (tmp_path / "log.jsonl").exists()
+
+
+def test_progress_line_states_rates_elapsed_and_eta():
+    row = {"total": 1.2345, "plan": 0.4561, "plan_prior": 0.4322, "depth": 0.3011, "future": 0.0}
+    line = progress_line(step=120, total=600, done=20, elapsed_s=40.0, batch_size=8, row=row)
+    assert line == (
+        "step 120/600 (20.0 %) | 0.50 steps/s | 4.0 samples/s | elapsed 40s | ETA 16m 00s"
+        " | loss 1.234 (plan 0.456, prior 0.432, depth 0.301, future 0.000)"
+    )
+    assert progress_line(1, 10, 0, 0.0, 8, row).split(" | ")[4] == "ETA -"
+    assert format_duration(3723) == "1h 02m 03s" and format_duration(65) == "1m 05s"
+
+
+def test_progress_lines_every_n_steps_and_the_compute_summary(tmp_path):
+    cfg = small_cfg()
+    lines: list[str] = []
+    tc = TrainConfig(steps=3, batch_size=2, warmup_steps=0, ema_ramp=1.0, log_every=2)
+    Trainer(cfg, tc, small_samples(2), tmp_path, clock=TickingClock(0.5), log=lines.append).run(progress=True)
+    steps = [int(re.match(r"step (\d+)/3 \(", line).group(1)) for line in lines]
+    assert steps == [2, 3]  # every log_every steps and at the last one
+    for line in lines:
+        assert re.fullmatch(r"step \d+/3 \([\d.]+ %\) \| [\d.]+ steps/s \| [\d.]+ samples/s \| elapsed \S+ \| ETA \S+ \| loss .*", line)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["steps"] == 3 and summary["batch_size"] == 2 and summary["samples_seen"] == 6
+    assert summary["epochs"] == pytest.approx(3.0)
+    assert summary["minutes"] == pytest.approx(summary["seconds"] / 60, abs=0.01)
+    assert summary["steps_per_s"] == pytest.approx(3 / summary["seconds"])
+    assert summary["machine"]["cpu_count"] == os.cpu_count() and summary["machine"]["torch"] == torch.__version__
+    assert summary["last_invocation"]["resumed_from_step"] is None and summary["evaluations"] == 0
 
 
 def test_future_supervision_adds_a_bev_loss(tmp_path):
@@ -88,6 +172,7 @@ def test_future_supervision_adds_a_bev_loss(tmp_path):
         s["next_images"] = s["images"][0]
         s["next_ego_to_global"] = s["ego_to_global"][0]
         s["next_valid"] = np.bool_(True)
-    trainer = Trainer(cfg, TrainConfig(steps=1, batch_size=2, warmup_steps=0), samples, tmp_path)
+    trainer = Trainer(cfg, TrainConfig(steps=3, batch_size=2, warmup_steps=0), samples, tmp_path)
     trainer.run(progress=False)
-    assert trainer.state.history[0]["future"] > 0
+    assert all(r["future"] > 0 for r in trainer.state.history) and len(trainer.state.history) == 3
+    assert all(np.isfinite(r["total"]) for r in trainer.state.history)
