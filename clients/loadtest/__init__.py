@@ -1,16 +1,59 @@
 """perf_analyzer-style load tester of a running ResWorld service (``resworld loadtest``).
 
-``runner`` drives sessions (closed loop, fixed frame rate or request rate) and
-measures windows until stable; ``stats`` holds the pure percentile/stability logic;
+``runner`` drives sessions (closed loop, fixed frame rate, request rate or open
+loop) and measures windows until stable, or for a whole soak; ``stats`` holds the
+pure percentile/stability/outcome/slope logic;
 ``report`` writes the table, JSON and CSV. See ``docs/clients.md``.
 """
 
-from .runner import Budget, LevelResult, LoadConfig, RunResult, SceneFrames, check_target, prepare_scenes, run, run_level
-from .stats import PERCENTILES, SERVER_FIELDS, RequestRecord, WindowStats, is_stable, latency_summary, percentile, spread, summarize
+from .runner import (
+    Budget,
+    LevelResult,
+    LoadConfig,
+    RunResult,
+    SceneFrames,
+    check_target,
+    parse_metrics_rss,
+    parse_proc_rss,
+    prepare_scenes,
+    run,
+    run_level,
+)
+from .stats import (
+    OUTCOMES,
+    PERCENTILES,
+    SERVER_FIELDS,
+    OutcomeCounts,
+    RequestRecord,
+    RssSample,
+    WindowStats,
+    classify,
+    count_outcomes,
+    is_stable,
+    latency_summary,
+    linear_slope,
+    open_loop_schedule,
+    percentile,
+    rss_slope_mib_per_min,
+    spread,
+    summarize,
+    window_series,
+)
 
 __all__ = [
     "Budget",
     "LevelResult",
+    "OUTCOMES",
+    "OutcomeCounts",
+    "RssSample",
+    "classify",
+    "count_outcomes",
+    "linear_slope",
+    "open_loop_schedule",
+    "parse_metrics_rss",
+    "parse_proc_rss",
+    "rss_slope_mib_per_min",
+    "window_series",
     "LoadConfig",
     "PERCENTILES",
     "RequestRecord",

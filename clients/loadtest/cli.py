@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--concurrency", type=_ints, default=(1,), help="sessions per level, a sweep: 1,2,4,8 (default 1)")
     load.add_argument("--frame-rate", type=float, default=None, help="per-session camera rate in Hz (e.g. 2, 12); default closed loop")
     load.add_argument("--request-rate", type=_floats, default=None, help="request-rate levels, frames/s over all sessions (a sweep: 4,8)")
+    load.add_argument("--open-loop", type=_floats, default=None, metavar="RATES",
+                      help="open-loop levels, requests/s sent whatever the replies (perf_analyzer's request-rate mode); "
+                      "counts 200, 503 + Retry-After, timeouts past --timeout, other")
     load.add_argument("--arrival", choices=("poisson", "constant"), default="poisson", help="request-rate arrival process (default %(default)s)")
     load.add_argument("--sessions", type=int, default=None, help="request-rate session pool (default: max --concurrency)")
     load.add_argument("--max-backlog", type=int, default=None, help="request-rate: arrivals waiting beyond this are dropped (default 4 x sessions)")
@@ -59,7 +62,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     measure.add_argument("--warmup-s", type=float, default=2.0, help="excluded warm-up per level, s (default %(default)s)")
     measure.add_argument("--window-s", type=float, default=3.0, help="time window, s (default %(default)s)")
     measure.add_argument("--window-count", type=int, default=None, help="count windows: replies per window (instead of --window-s)")
-    measure.add_argument("--stability", type=float, default=10.0, help="stability threshold, percent (default %(default)s)")
+    measure.add_argument("--stability", type=float, default=10.0,
+                         help="stability threshold in percent, 0 < x < 100: max / min - 1 of the last windows (default %(default)s)")
+    measure.add_argument("--soak", action="store_true",
+                         help="run each level for its whole share of --duration: no stability stop, a p50/p99 timeline, "
+                         "the server's RSS and its slope")
+    measure.add_argument("--server-pid", type=int, default=None,
+                         help="soak/open loop: read the server's RSS from /proc/PID/status (same machine)")
+    measure.add_argument("--rss-interval", type=float, default=5.0, help="RSS sampling period, s (default %(default)s)")
     measure.add_argument("--stable-windows", type=int, default=3, help="windows the stability rule looks at (default %(default)s)")
     measure.add_argument("--max-windows", type=int, default=10, help="windows per level at most (default %(default)s)")
     measure.add_argument("--max-requests", type=int, default=20_000, help="hard cap on requests over the whole run (default %(default)s)")
@@ -86,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
             url=args.url,
             concurrency=args.concurrency,
             request_rates=args.request_rate or (),
+            open_loop_rates=args.open_loop or (),
             sessions=args.sessions,
             arrival=args.arrival,
             frame_rate_hz=args.frame_rate,
@@ -100,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
             warmup_s=args.warmup_s,
             window_s=args.window_s,
             window_count=args.window_count,
-            stability=args.stability / 100.0,
+            stability_pct=args.stability,
             stable_windows=args.stable_windows,
             max_windows=args.max_windows,
             max_requests=args.max_requests,
@@ -112,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
             allow_remote=args.allow_remote,
             all_modes=args.all_modes,
             seed=args.seed,
+            soak=args.soak,
+            server_pid=args.server_pid,
+            rss_interval_s=args.rss_interval,
         )
     except ValueError as exc:
         print(f"resworld loadtest: {exc}", file=sys.stderr)

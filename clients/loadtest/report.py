@@ -76,7 +76,38 @@ def level_row(level: LevelResult) -> dict[str, Any]:
     if s.schedule_delay_ms is not None:
         row["schedule_delay_p50_ms"] = s.schedule_delay_ms.get("p50")
         row["schedule_delay_p99_ms"] = s.schedule_delay_ms.get("p99")
+    if level.outcomes is not None:
+        o = level.outcomes
+        row.update({"open_sent": o.sent, "open_ok": o.ok, "open_503_retry_after": o.overloaded, "open_timeout": o.timeout,
+                    "open_other": o.other, "accepted_p99_ms": o.accepted_p99_ms, "peak_sessions": level.peak_sessions})
+    if level.rss:
+        row["rss_first_mib"] = level.rss[0].rss_bytes / 2**20
+        row["rss_last_mib"] = level.rss[-1].rss_bytes / 2**20
+        row["rss_slope_mib_per_min"] = level.rss_slope_mib_per_min
     return row
+
+
+def level_details(level: LevelResult) -> list[str]:
+    """Open-loop outcomes, the soak timeline and the server's RSS of one level (none for a sweep level)."""
+    lines = []
+    o = level.outcomes
+    if o is not None:
+        p99 = "-" if o.accepted_p99_ms is None else f"{o.accepted_p99_ms:.1f} ms"
+        status = ", ".join(f"{k} x{v}" for k, v in o.by_status.items())
+        lines.append(f"{level.name}: sent {o.sent}, ok {o.ok}, 503 + Retry-After {o.overloaded}, timeout {o.timeout}, "
+                     f"other {o.other}; accepted p99 {p99}; peak sessions {level.peak_sessions}; by status: {status}")
+    if len(level.series) > 1 and (level.rss or o is not None or level.stop_reason == "duration"):
+        lines.append(f"{level.name} timeline: " + "  ".join(
+            f"{w['start_s']:.0f}s {_num(w['p50_ms'])}/{_num(w['p99_ms'])}" for w in level.series) + "  (p50/p99 ms)")
+    if level.rss:
+        first, last = level.rss[0].rss_bytes / 2**20, level.rss[-1].rss_bytes / 2**20
+        slope = "-" if level.rss_slope_mib_per_min is None else f"{level.rss_slope_mib_per_min:+.2f} MiB/min"
+        lines.append(f"{level.name} server RSS: {first:.1f} -> {last:.1f} MiB over {len(level.rss)} samples, slope {slope}")
+    return lines
+
+
+def _num(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}" if abs(value) >= 100 else f"{value:.1f}"
 
 
 def _cell(value: Any, width: int) -> str:
@@ -104,7 +135,9 @@ def table(result: RunResult) -> str:
         + (f", {cfg['arrival']} arrivals" if cfg["mode"] == "request_rate" else "")
         + f", {cfg['transport']} {cfg['encoding']} {cfg['image_format']}, scene stream {cfg['stream_rate']}; "
         + (f"windows of {cfg['window_count']} replies" if cfg["window_count"] else f"windows of {cfg['window_s']:g} s")
-        + f", stable: last {cfg['stable_windows']} within {100 * cfg['stability']:.0f}%, warm-up {cfg['warmup_s']:g} s",
+        + (", each level for its whole time (no stability stop)" if cfg["soak"] or cfg["mode"] == "open_loop"
+           else f", stable: last {cfg['stable_windows']} within {cfg['stability_pct']:g}%")
+        + f", warm-up {cfg['warmup_s']:g} s",
         "latency ms (client, send to reply); server ms = reply timing means; ovh = latency mean - server total mean",
         " ".join(_cell(h, w) if i == 0 else h.rjust(w) for i, (h, w, _) in enumerate(COLUMNS)),
     ]
@@ -116,6 +149,8 @@ def table(result: RunResult) -> str:
         s = level.summary
         if s is not None and s.errors:
             lines.append(f"errors at {level.name}: " + ", ".join(f"{k} x{v}" for k, v in s.errors.items()))
+    for level in result.levels:
+        lines.extend(level_details(level))
     lines.append(f"run: {result.duration_s:.1f} s ({result.stop_reason}), scenes prepared in {result.prepare_s:.1f} s (not measured)")
     return "\n".join(lines)
 

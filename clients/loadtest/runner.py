@@ -12,13 +12,23 @@ of three ways:
   (counted), as a car would drop stale frames;
 * **request rate** (``request_rates``): frames arrive for the pool of ``sessions``
   at a constant or Poisson rate over all sessions; a free session takes the next
-  arrival, arrivals beyond ``max_backlog`` waiting are dropped.
+  arrival, arrivals beyond ``max_backlog`` waiting are dropped;
+* **open loop** (``open_loop_rates``, perf_analyzer's request-rate mode): frames are
+  sent at their scheduled times whatever the replies; each goes to an idle session,
+  and a new session joins the pool when none is idle, so nothing waits on a reply.
+  Outcomes are counted (``stats.count_outcomes``: 200, 503 + Retry-After, timeout
+  past ``timeout_s``, other) and the p99 of the accepted requests reported.
 
 Frames of one session are sent one at a time (the service refuses out-of-order
 timestamps). After ``warmup_s`` the level is measured in windows of ``window_s``
 seconds (or ``window_count`` replies) until the last ``stable_windows`` windows
-are stable (``stats.is_stable``) or ``max_windows`` were taken. A request never
-raises: its failure is recorded by kind. Total requests and total time are capped.
+are stable (``stats.is_stable``) or ``max_windows`` were taken. In ``soak`` mode and
+in open loop a level runs for its whole share of ``max_duration_s`` instead (no
+early stop), its windows form a timeline of p50/p99, and the server's resident
+memory is sampled (``server_pid``, or ``process_resident_memory_bytes`` on
+``/metrics`` where the service exports it) and fitted to a slope in MiB/min. A
+request never raises: its failure is recorded by kind. Total requests and total
+time are capped.
 """
 
 from __future__ import annotations
@@ -54,9 +64,21 @@ from clients.sdk import (
 )
 from clients.sdk.client import DEFAULT_URL
 
-from .stats import RequestRecord, WindowStats, is_stable, spread, summarize
+from .stats import (
+    OutcomeCounts,
+    RequestRecord,
+    RssSample,
+    WindowStats,
+    count_outcomes,
+    is_stable,
+    open_loop_schedule,
+    rss_slope_mib_per_min,
+    spread,
+    summarize,
+    window_series,
+)
 
-MODES = ("closed_loop", "frame_rate", "request_rate")
+MODES = ("closed_loop", "frame_rate", "request_rate", "open_loop")
 ARRIVALS = ("poisson", "constant")
 TRANSPORTS = ("http", "ws")
 
@@ -71,6 +93,7 @@ class LoadConfig:
     url: str = DEFAULT_URL
     concurrency: tuple[int, ...] = (1,)  # sessions per level; one level per value
     request_rates: tuple[float, ...] = ()  # if given: request-rate levels (over all sessions) instead
+    open_loop_rates: tuple[float, ...] = ()  # if given: open-loop levels (requests/s, sent whatever the replies)
     sessions: int | None = None  # request-rate mode: session pool size (default max(concurrency))
     arrival: str = "poisson"  # request-rate mode: poisson | constant
     frame_rate_hz: float | None = None  # per-session camera rate; None = closed loop
@@ -85,7 +108,7 @@ class LoadConfig:
     warmup_s: float = 2.0
     window_s: float = 3.0
     window_count: int | None = None  # count windows: this many replies per window instead of window_s
-    stability: float = 0.10
+    stability_pct: float = 10.0  # percent: max / min - 1 of the last stable_windows windows
     stable_windows: int = 3
     max_windows: int = 10
     max_window_s: float = 60.0  # a count window ends after this long regardless
@@ -99,6 +122,9 @@ class LoadConfig:
     allow_remote: bool = False
     all_modes: bool = False
     seed: int = 0  # arrival process
+    soak: bool = False  # run every level for its whole time share: no early stop, a p50/p99 timeline
+    server_pid: int | None = None  # read the server's RSS from /proc/PID/status (same machine)
+    rss_interval_s: float = 5.0  # RSS sampling period in soak and open-loop levels
 
     def __post_init__(self) -> None:
         problems = []
@@ -106,6 +132,10 @@ class LoadConfig:
             problems.append("concurrency values must be >= 1")
         if self.request_rates and min(self.request_rates) <= 0:
             problems.append("request rates must be > 0")
+        if self.open_loop_rates and min(self.open_loop_rates) <= 0:
+            problems.append("open-loop rates must be > 0")
+        if self.open_loop_rates and (self.request_rates or self.frame_rate_hz is not None):
+            problems.append("give open_loop_rates alone, not with request_rates or frame_rate_hz")
         if self.sessions is not None and self.sessions < 1:
             problems.append("sessions must be >= 1")
         if self.arrival not in ARRIVALS:
@@ -128,8 +158,14 @@ class LoadConfig:
             problems.append("warmup_s must be >= 0, window_s and max_window_s > 0")
         if self.window_count is not None and self.window_count < 1:
             problems.append("window_count must be >= 1")
-        if not 0 < self.stability < 1 or self.stable_windows < 1 or self.max_windows < 1:
-            problems.append("stability must be in (0, 1), stable_windows and max_windows >= 1")
+        if not 0 < self.stability_pct < 100:
+            problems.append(f"stability_pct is a percent and must be in (0, 100), got {self.stability_pct:g}")
+        if self.stable_windows < 1 or self.max_windows < 1:
+            problems.append("stable_windows and max_windows must be >= 1")
+        if self.server_pid is not None and self.server_pid < 1:
+            problems.append("server_pid must be a process id >= 1")
+        if self.rss_interval_s <= 0:
+            problems.append("rss_interval_s must be > 0")
         if self.max_requests < 1 or self.max_duration_s <= 0 or self.timeout_s <= 0 or self.retries < 0:
             problems.append("max_requests >= 1, max_duration_s > 0, timeout_s > 0, retries >= 0")
         if problems:
@@ -137,6 +173,8 @@ class LoadConfig:
 
     @property
     def mode(self) -> str:
+        if self.open_loop_rates:
+            return "open_loop"
         if self.request_rates:
             return "request_rate"
         return "frame_rate" if self.frame_rate_hz is not None else "closed_loop"
@@ -147,8 +185,15 @@ class LoadConfig:
             return self.scene_rate
         return "keyframe" if self.frame_rate_hz is not None and self.frame_rate_hz <= 2.0 else "12hz"
 
+    @property
+    def continuous(self) -> bool:
+        """Whether a level runs for its whole time (soak, open loop) instead of until stable."""
+        return self.soak or bool(self.open_loop_rates)
+
     def levels(self) -> list[tuple[int, float | None]]:
-        """(sessions, request rate or None) per level, in run order."""
+        """(sessions, request rate or None) per level, in run order (open loop: the first pool)."""
+        if self.open_loop_rates:
+            return [(self.sessions or max(self.concurrency or (1,)), float(r)) for r in self.open_loop_rates]
         if self.request_rates:
             pool = self.sessions or max(self.concurrency or (1,))
             return [(pool, float(r)) for r in self.request_rates]
@@ -194,9 +239,14 @@ class LevelResult:
     windows: list[WindowStats]
     summary: WindowStats | None
     stable: bool
-    stop_reason: str  # stable | max_windows | max_requests | max_duration | no_replies
+    stop_reason: str  # stable | max_windows | duration (soak, open loop) | max_requests | max_duration | no_replies
     sent: int
     warmup: WindowStats | None = None
+    series: list[dict[str, float | None]] = field(default_factory=list)  # per window: start, throughput, p50, p99
+    rss: list[RssSample] = field(default_factory=list)  # the server's resident memory over the level
+    rss_slope_mib_per_min: float | None = None
+    outcomes: OutcomeCounts | None = None  # open loop: requests sent after the warm-up, by outcome
+    peak_sessions: int = 0  # open loop: the pool grows when every session is busy
 
 
 @dataclass
@@ -347,13 +397,15 @@ class _Level:
             else:
                 body = encode(PlanRequest(frames=[frame], all_modes=self.cfg.all_modes), self.cfg.encoding)
                 sent = time.perf_counter()
-                result = (await self.client.plan_body(body)).results[0]
+                result = (await self.client.plan_body(body, session_id=session.id)).results[0]
             done = time.perf_counter()
             stand_ins = sum(1 for slot in result.history.frames[1:] if slot.stand_in)
-            record = RequestRecord(session.index, sent, done, None, due, result.timing.model_dump(), stand_ins)
+            status = 200 if self.cfg.transport == "http" else None
+            record = RequestRecord(session.index, sent, done, None, due, result.timing.model_dump(), stand_ins, status)
         except APIError as exc:
             now = time.perf_counter()
-            record = RequestRecord(session.index, now if sent is None else sent, now, exc.kind, due)
+            record = RequestRecord(session.index, now if sent is None else sent, now, exc.kind, due,
+                                   status=exc.status, retry_after_s=exc.retry_after_s)
         except Exception as exc:  # a request never raises: transport errors, timeouts, closed sockets
             now = time.perf_counter()
             record = RequestRecord(session.index, now if sent is None else sent, now, type(exc).__name__, due)
@@ -412,6 +464,53 @@ class _Level:
             await self.send(session, session.cursor, due)
             session.cursor += 1
 
+    async def open_loop(self, start: float, rate: float, rng: np.random.Generator, new_session: Callable[[], _Session]) -> None:
+        """Send at the scheduled times whatever the replies; an idle session takes each frame,
+        a new one (``new_session``) joins when every session is busy."""
+        end = min(self.budget.level_deadline, self.budget.deadline)
+        idle = list(self.sessions)
+        inflight: set[asyncio.Task] = set()
+
+        async def fire(session: _Session, due: float) -> None:
+            await self.send(session, session.cursor, due)
+            session.cursor += 1
+            idle.append(session)
+
+        for offset in open_loop_schedule(rate, max(end - start, 1e-3), self.cfg.arrival, rng):
+            due = start + float(offset)
+            if await self._sleep_until(due) or not self.budget.take():
+                break
+            session = idle.pop() if idle else new_session()
+            task = asyncio.create_task(fire(session, due))
+            inflight.add(task)
+            task.add_done_callback(inflight.discard)
+        if inflight:  # every request ends by its timeout: wait for the outcomes
+            await asyncio.gather(*inflight, return_exceptions=True)
+
+    async def sample_rss(self, start: float, out: list[RssSample]) -> None:
+        """Append the server's RSS every ``rss_interval_s`` until the level stops."""
+        while True:
+            rss = await self.read_rss()
+            if rss is None and not out:
+                return  # no source: nothing to sample
+            if rss is not None:
+                out.append(RssSample(time.perf_counter() - start, rss))
+            if await self._sleep_until(time.perf_counter() + self.cfg.rss_interval_s):
+                return
+
+    async def read_rss(self) -> int | None:
+        """Resident bytes of the server: /proc/PID/status with ``server_pid``, else /metrics."""
+        if self.cfg.server_pid is not None:
+            try:
+                with open(f"/proc/{self.cfg.server_pid}/status") as handle:
+                    return parse_proc_rss(handle.read())
+            except OSError:
+                return None
+        try:
+            return parse_metrics_rss(await self.client.metrics())
+        except Exception:  # best effort: a failed scrape is a missing sample, not a failed run
+            return None
+
     async def _sleep_until(self, t: float) -> bool:
         """Sleep until perf_counter ``t``; True if the level stopped meanwhile."""
         while True:
@@ -425,6 +524,26 @@ class _Level:
                 return True
             except asyncio.TimeoutError:
                 return False
+
+
+def parse_proc_rss(status_text: str) -> int | None:
+    """Bytes of ``VmRSS`` in the text of ``/proc/PID/status``; None when it is missing."""
+    for line in status_text.splitlines():
+        if line.startswith("VmRSS:"):
+            value, unit = line.split()[1:3]
+            if unit != "kB":
+                raise ValueError(f"VmRSS in unexpected unit {unit!r}")
+            return int(value) * 1024
+    return None
+
+
+def parse_metrics_rss(exposition: str) -> int | None:
+    """``process_resident_memory_bytes`` from a Prometheus text exposition (the process
+    collector of prometheus_client); None when the service does not export it."""
+    for line in exposition.splitlines():
+        if line.startswith("process_resident_memory_bytes"):
+            return int(float(line.split()[-1]))
+    return None
 
 
 async def _wait(until: Callable[[], bool], level: _Level, poll_s: float = 0.02) -> None:
@@ -444,12 +563,23 @@ async def run_level(
     progress: Callable[[str], None] | None = None,
 ) -> LevelResult:
     """Drive one level until stable, out of windows or out of budget; delete its sessions."""
-    name = f"rate={request_rate:g}/s" if request_rate is not None else f"concurrency={sessions}"
+    kind = "open" if cfg.mode == "open_loop" else "rate"
+    name = f"{kind}={request_rate:.4g}/s" if request_rate is not None else f"concurrency={sessions}"
     pool = [_Session(i, f"{session_prefix}-s{i}", scenes[i % len(scenes)]) for i in range(sessions)]
     level = _Level(cfg, client, budget, pool)
+
+    def new_session() -> _Session:
+        i = len(pool)
+        pool.append(_Session(i, f"{session_prefix}-s{i}", scenes[i % len(scenes)]))
+        return pool[-1]
+
     start = time.perf_counter()
     queue: asyncio.Queue = asyncio.Queue()  # request-rate mode: arrival times waiting for a free session
-    if request_rate is not None:
+    rss: list[RssSample] = []
+    if cfg.mode == "open_loop":
+        assert request_rate is not None, "an open-loop level has a rate"
+        drivers = [level.open_loop(start, request_rate, np.random.default_rng(cfg.seed), new_session)]
+    elif request_rate is not None:
         backlog = cfg.max_backlog or 4 * sessions
         rng = np.random.default_rng(cfg.seed)
         drivers = [level.arrivals(queue, start, request_rate, backlog, rng)] + [level.rate_worker(s, queue) for s in pool]
@@ -458,6 +588,7 @@ async def run_level(
     else:
         drivers = [level.closed_loop(s) for s in pool]
     tasks = [asyncio.create_task(d) for d in drivers]
+    sampler = asyncio.create_task(level.sample_rss(start, rss)) if cfg.continuous else None
     if progress:
         progress(f"[{name}] {sessions} session(s), {cfg.mode.replace('_', ' ')}, warm-up {cfg.warmup_s:g} s")
 
@@ -470,7 +601,8 @@ async def run_level(
     windows: list[WindowStats] = []
     slices: list[list[RequestRecord]] = []
     reason = "max_windows"
-    while len(windows) < cfg.max_windows:
+    max_windows = math.inf if cfg.continuous else cfg.max_windows
+    while len(windows) < max_windows:
         if budget.check() is not None:
             reason = budget.check() or reason
             break
@@ -488,10 +620,10 @@ async def run_level(
         stats = summarize(recs, w0 - start, w1 - w0, drops_between(w0, w1), history_slots)
         windows.append(stats)
         slices.append(recs)
-        stable = is_stable(windows, cfg.stability, cfg.stable_windows)
+        stable = is_stable(windows, cfg.stability_pct / 100.0, cfg.stable_windows)
         if progress:
             progress(_progress_line(name, len(windows), cfg, windows, stable))
-        if stable:
+        if stable and not cfg.continuous:
             reason = "stable"
             break
         if budget.check() is not None:
@@ -506,9 +638,14 @@ async def run_level(
     for task in pending:
         task.cancel()
     await asyncio.gather(*tasks, return_exceptions=True)
+    if sampler is not None:
+        await asyncio.gather(sampler, return_exceptions=True)
     await _close_sessions(client, pool)
+    if cfg.continuous and reason == "max_duration":
+        reason = "duration"  # a soak or open-loop level is meant to run out its time: its planned end
 
-    n = min(cfg.stable_windows, len(windows))
+    # a continuous level is summarised over all its windows, a sweep level over its last ones
+    n = len(windows) if cfg.continuous else min(cfg.stable_windows, len(windows))
     summary = None
     if n:
         merged = [r for recs in slices[-n:] for r in recs]
@@ -526,6 +663,11 @@ async def run_level(
         stop_reason=reason,
         sent=level.sent,
         warmup=summarize(warm, 0.0, warm_end - start, drops_between(start, warm_end), history_slots) if warm else None,
+        series=window_series(windows),
+        rss=rss,
+        rss_slope_mib_per_min=rss_slope_mib_per_min([r for r in rss if r.t_s >= warm_end - start]),  # warm-up growth excluded
+        outcomes=count_outcomes([r for r in level.records if r.sent >= warm_end], cfg.timeout_s) if cfg.mode == "open_loop" else None,
+        peak_sessions=len(pool),
     )
 
 
@@ -550,7 +692,8 @@ def _progress_line(name: str, index: int, cfg: LoadConfig, windows: Sequence[Win
     p50 = f"{w.latency_ms['p50']:.1f}" if w.latency_ms["p50"] is not None else "-"
     p99 = f"{w.latency_ms['p99']:.1f}" if w.latency_ms["p99"] is not None else "-"
     errors = sum(w.errors.values())
-    line = f"[{name}] window {index}/{cfg.max_windows}: {w.throughput_fps:.2f} frames/s, p50 {p50} ms, p99 {p99} ms, errors {errors}"
+    of = "" if cfg.continuous else f"/{cfg.max_windows}"
+    line = f"[{name}] window {index}{of}: {w.throughput_fps:.2f} frames/s, p50 {p50} ms, p99 {p99} ms, errors {errors}"
     if w.dropped:
         line += f", dropped {w.dropped}"
     if len(windows) >= cfg.stable_windows:
@@ -600,7 +743,10 @@ async def _run_async(
     biggest = max(s for s, _ in levels)
     results: list[LevelResult] = []
     retry = RetryPolicy(max_retries=cfg.retries)
-    limits = httpx.Limits(max_connections=biggest + 4, max_keepalive_connections=biggest + 4)
+    connections = biggest + 4
+    if cfg.open_loop_rates:  # a connection per request in flight, or the client would queue them
+        connections = max(connections, min(512, int(max(cfg.open_loop_rates) * cfg.timeout_s) + 4))
+    limits = httpx.Limits(max_connections=connections, max_keepalive_connections=biggest + 4)
     async with AsyncResWorldClient(
         cfg.url, api_key=cfg.api_key, timeout_s=cfg.timeout_s, encoding=cfg.encoding, retry=retry, limits=limits
     ) as client:
@@ -619,10 +765,11 @@ async def _run_async(
         levels=results,
         started_at=started_at,
         duration_s=time.perf_counter() - start,
-        stop_reason=budget.reason or "completed",
+        stop_reason="completed" if budget.reason is None or (cfg.continuous and budget.reason == "max_duration") else budget.reason,
         prepare_s=prepare_s,
         client={"host": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
     )
 
 
-__all__ = ["Budget", "LevelResult", "LoadConfig", "RunResult", "SceneFrames", "check_target", "prepare_scenes", "run", "run_level"]
+__all__ = ["Budget", "LevelResult", "LoadConfig", "RunResult", "SceneFrames", "check_target", "parse_metrics_rss", "parse_proc_rss",
+           "prepare_scenes", "run", "run_level"]

@@ -40,6 +40,8 @@ class RequestRecord:
     due: float | None = None  # when the schedule wanted it sent (fixed rate / request rate)
     server: dict[str, float] | None = None  # the reply's timing (SERVER_FIELDS + batch_size)
     stand_ins: int = 0  # history slots the service filled with the current frame
+    status: int | None = None  # HTTP status (200 on success); None for transport errors and websockets
+    retry_after_s: float | None = None  # the reply's Retry-After, parsed
 
     @property
     def latency_s(self) -> float:
@@ -153,3 +155,108 @@ def is_stable(windows: Sequence[WindowStats], threshold: float = 0.10, n: int = 
     last = windows[-n:]
     limit = threshold + 1e-12  # 11 / 10 - 1 is 0.10000000000000009 in floats
     return spread([w.throughput_fps for w in last]) <= limit and spread([w.p50_ms for w in last]) <= limit
+
+
+# --------------------------------------------------------------------------- soak and open loop
+
+OUTCOMES: tuple[str, ...] = ("ok", "overloaded", "timeout", "other")
+
+
+def classify(record: RequestRecord, deadline_s: float) -> str:
+    """One request's outcome in an open-loop run.
+
+    ``ok``: a 200 within the deadline; ``overloaded``: a 503 that carried Retry-After
+    (the service shedding load as it should); ``timeout``: no reply within
+    ``deadline_s`` (the client gave up, or the reply came too late to use); ``other``:
+    everything else (a 503 without Retry-After, 4xx, 5xx, transport errors).
+    """
+    if record.ok:
+        return "ok" if record.latency_s <= deadline_s else "timeout"
+    if record.error is not None and record.error.endswith("Timeout"):
+        return "timeout"
+    if record.status == 503 and record.retry_after_s is not None:
+        return "overloaded"
+    return "other"
+
+
+@dataclass(frozen=True)
+class OutcomeCounts:
+    """Counts of :func:`classify` outcomes, by status code too, and the p99 of the accepted."""
+
+    sent: int
+    ok: int
+    overloaded: int
+    timeout: int
+    other: int
+    by_status: dict[str, int]  # "200", "503", "409", ... and exception names for transport errors
+    accepted_latency_ms: dict[str, float | None]  # latency_summary of the ok requests
+
+    @property
+    def accepted_p99_ms(self) -> float | None:
+        return self.accepted_latency_ms.get("p99")
+
+
+def count_outcomes(records: Sequence[RequestRecord], deadline_s: float) -> OutcomeCounts:
+    """Tally an open-loop run's requests (see :func:`classify`)."""
+    kinds = Counter(classify(r, deadline_s) for r in records)
+    by_status = Counter(str(r.status) if r.status is not None else (r.error or "ok") for r in records)
+    accepted = [r.latency_s for r in records if classify(r, deadline_s) == "ok"]
+    return OutcomeCounts(
+        sent=len(records),
+        ok=kinds["ok"],
+        overloaded=kinds["overloaded"],
+        timeout=kinds["timeout"],
+        other=kinds["other"],
+        by_status=dict(sorted(by_status.items())),
+        accepted_latency_ms=latency_summary(accepted),
+    )
+
+
+def open_loop_schedule(rate_hz: float, duration_s: float, arrival: str, rng: np.random.Generator) -> np.ndarray:
+    """Send times (s from the start, ascending, in ``[0, duration_s)``) of an open-loop run.
+
+    ``constant``: every ``1 / rate_hz`` from 0; ``poisson``: exponential gaps of mean
+    ``1 / rate_hz``, the first after one gap. The times do not depend on replies.
+    """
+    if rate_hz <= 0 or duration_s <= 0:
+        raise ValueError(f"rate_hz and duration_s must be > 0, got {rate_hz}, {duration_s}")
+    if arrival == "constant":
+        return np.arange(int(math.ceil(duration_s * rate_hz))) / rate_hz
+    if arrival != "poisson":
+        raise ValueError(f"arrival must be poisson or constant, got {arrival!r}")
+    times: list[np.ndarray] = []
+    t = 0.0
+    while t < duration_s:  # draw in blocks: the count is not known in advance
+        block = t + np.cumsum(rng.exponential(1.0 / rate_hz, max(16, int(rate_hz * duration_s * 0.25))))
+        times.append(block)
+        t = float(block[-1])
+    out = np.concatenate(times)
+    return out[out < duration_s]
+
+
+def linear_slope(x: Sequence[float], y: Sequence[float]) -> float | None:
+    """Least-squares slope of ``y`` over ``x``; None with fewer than 2 distinct ``x``."""
+    xs, ys = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if xs.size < 2 or xs.size != ys.size or np.ptp(xs) == 0:
+        return None
+    xc = xs - xs.mean()
+    return float(np.dot(xc, ys - ys.mean()) / np.dot(xc, xc))
+
+
+@dataclass(frozen=True)
+class RssSample:
+    """The server's resident memory at one time (s since the level started)."""
+
+    t_s: float
+    rss_bytes: int
+
+
+def rss_slope_mib_per_min(samples: Sequence[RssSample]) -> float | None:
+    """Growth of resident memory, MiB per minute, fitted over all samples (least squares)."""
+    return linear_slope([s.t_s / 60.0 for s in samples], [s.rss_bytes / 2**20 for s in samples])
+
+
+def window_series(windows: Sequence[WindowStats]) -> list[dict[str, float | None]]:
+    """Per window: start (s), throughput and p50/p99 latency (ms): a soak's timeline."""
+    return [{"start_s": w.start_s, "throughput_fps": w.throughput_fps, "p50_ms": w.latency_ms.get("p50"),
+             "p99_ms": w.latency_ms.get("p99"), "errors": float(sum(w.errors.values()))} for w in windows]

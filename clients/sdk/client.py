@@ -48,6 +48,7 @@ from .wire import (
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 REQUEST_ID_HEADER = "X-Request-ID"
+SESSION_HEADER = "X-Session-Id"  # the routing key of a consistent-hash router in front of replicas
 
 
 class _Base:
@@ -80,9 +81,19 @@ class _Base:
         request = frames if isinstance(frames, PlanRequest) else PlanRequest(frames=list(frames), all_modes=all_modes)
         return encode(request, self.encoding)
 
-    def _plan_headers(self, encoding: str) -> dict[str, str]:
+    def _plan_headers(self, encoding: str, session_id: str | None = None) -> dict[str, str]:
+        """Body type, and the session as ``X-Session-Id`` when the request holds one: a
+        consistent-hash router (``resworld fleet``, docs/deploy.md) routes on it."""
         kind = content_type(encoding)
-        return {"Content-Type": kind, "Accept": kind}
+        headers = {"Content-Type": kind, "Accept": kind}
+        if session_id is not None:
+            headers[SESSION_HEADER] = session_id
+        return headers
+
+    @staticmethod
+    def _one_session(frames: Sequence[PlanFrame] | PlanRequest) -> str | None:
+        ids = {f.session_id for f in (frames.frames if isinstance(frames, PlanRequest) else frames)}
+        return ids.pop() if len(ids) == 1 else None
 
     @staticmethod
     def _failure(response: httpx.Response) -> Exception:
@@ -163,11 +174,12 @@ class ResWorldClient(_Base):
 
     def plan_batch(self, frames: Sequence[PlanFrame] | PlanRequest, all_modes: bool = False) -> PlanResponse:
         """``POST /v1/plan`` with frames of one or many sessions; results in request order."""
-        return self.plan_body(self._plan_body(frames, all_modes))
+        return self.plan_body(self._plan_body(frames, all_modes), session_id=self._one_session(frames))
 
-    def plan_body(self, body: bytes, encoding: str | None = None) -> PlanResponse:
-        """``POST /v1/plan`` with an already encoded :class:`PlanRequest` (load generators)."""
-        headers = self._plan_headers(encoding or self.encoding)
+    def plan_body(self, body: bytes, encoding: str | None = None, session_id: str | None = None) -> PlanResponse:
+        """``POST /v1/plan`` with an already encoded :class:`PlanRequest` (load generators);
+        ``session_id``: the one session it holds, if so (sent as ``X-Session-Id``)."""
+        headers = self._plan_headers(encoding or self.encoding, session_id)
         return self._plan_reply(self.request("POST", "/v1/plan", content=body, headers=headers))
 
     def stream(self, session_id: str, encoding: str | None = None, open_timeout_s: float = 10.0) -> SessionStream:
@@ -267,10 +279,10 @@ class AsyncResWorldClient(_Base):
         return (await self.plan_batch([frame], all_modes)).results[0]
 
     async def plan_batch(self, frames: Sequence[PlanFrame] | PlanRequest, all_modes: bool = False) -> PlanResponse:
-        return await self.plan_body(self._plan_body(frames, all_modes))
+        return await self.plan_body(self._plan_body(frames, all_modes), session_id=self._one_session(frames))
 
-    async def plan_body(self, body: bytes, encoding: str | None = None) -> PlanResponse:
-        headers = self._plan_headers(encoding or self.encoding)
+    async def plan_body(self, body: bytes, encoding: str | None = None, session_id: str | None = None) -> PlanResponse:
+        headers = self._plan_headers(encoding or self.encoding, session_id)
         return self._plan_reply(await self.request("POST", "/v1/plan", content=body, headers=headers))
 
     def stream(self, session_id: str, encoding: str | None = None, open_timeout_s: float = 10.0) -> AsyncSessionStream:

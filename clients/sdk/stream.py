@@ -96,7 +96,7 @@ class SessionStream:
         direct = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
         ws = connect(
             ws_base + stream_path(session_id),
-            additional_headers=_ws_headers(headers),
+            additional_headers={**_ws_headers(headers), "X-Session-Id": session_id},
             open_timeout=open_timeout_s,
             max_size=MAX_MESSAGE_BYTES,
             **direct,
@@ -147,7 +147,7 @@ class AsyncSessionStream:
 
     def __init__(self, ws_base: str, session_id: str, headers: dict[str, str], encoding: str, timeout_s: float | None, open_timeout_s: float = 10.0):
         self._url = ws_base + stream_path(session_id)
-        self._headers = _ws_headers(headers)
+        self._headers = {**_ws_headers(headers), "X-Session-Id": session_id}  # the routing key behind a router
         self._open_timeout_s = open_timeout_s
         self._ws: Any = None
         self.session_id = session_id

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from resworld.geometry import can_bus_matrix, cameras_to_current
+from resworld.geometry import can_bus_matrix, can_bus_row, cameras_to_current
 
 from .config import KEYFRAME_INTERVAL_S, TICK_RATE_HZ, RenderConfig, WorldConfig, ticks_per_frame
 from .scene import Frame, Scene
@@ -179,7 +179,8 @@ def write_dataset(
         "format": FORMAT,
         "version": FORMAT_VERSION,
         "seed": seed,
-        "scene_seed_rule": "Scene.generate(seed=(seed, scene_index))",
+        "scene_seed_rule": "Scene.generate(seed=(seed, scene_index), config=world_config, duration_s=duration_s)",
+        "duration_s": duration_s,
         "num_scenes": num_scenes,
         "rate": rate,
         "frame_interval_s": step / TICK_RATE_HZ,
@@ -266,9 +267,17 @@ class Sample:
         """(T, 4, 4) float64."""
         return np.stack([f.ego_to_global for f in self.frames])
 
-    def can_bus(self, wrap_yaw: bool = True) -> np.ndarray:
-        """(T, 18) float32 model input built from the frames' rows (``can_bus_matrix``)."""
-        return can_bus_matrix(np.stack([f.can_bus_row for f in self.frames]), wrap_yaw=wrap_yaw)
+    def can_bus(self, wrap_yaw: bool = True, rotation: str = "quaternion") -> np.ndarray:
+        """(T, 18) float32 model input built from the frames' rows (``can_bus_matrix``).
+
+        ``rotation`` is the model's ``can_bus_rotation``: the stored rows hold the
+        quaternion; ``released`` rebuilds them with [w, w, w, w] (``can_bus_row``).
+        """
+        if rotation == "quaternion":
+            rows = np.stack([f.can_bus_row for f in self.frames])
+        else:
+            rows = np.stack([can_bus_row(f.ego_to_global, f.ego_status, rotation) for f in self.frames])
+        return can_bus_matrix(rows, wrap_yaw=wrap_yaw)
 
     def cameras_to_current(self) -> np.ndarray:
         """(T, N, 4, 4) float64: each frame's cameras -> the current ego frame."""

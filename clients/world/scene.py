@@ -2,9 +2,13 @@
 
 ``Scene.generate(seed)`` builds the road map, buildings, parked vehicles, traffic
 lights, pedestrians and a fleet of moving vehicles whose vehicle 0 is the ego, then
-runs the traffic for ``warmup_s + duration_s`` at 12 Hz. Frames are rendered on
-demand at any tick: ``rate="keyframe"`` gives one every 0.5 s (ticks 0, 6, 12, ...),
-``rate="12hz"`` every tick of the same run, so both streams show the same scene.
+runs the traffic for ``warmup_s + duration_s`` on a fixed 12 Hz clock. Frames are
+rendered on demand at any tick: ``rate="keyframe"`` gives one every 0.5 s (ticks 0, 6,
+12, ...), ``rate="12hz"`` every tick of the same run, so both streams show the same
+scene. Neither the output rate nor the scene's length draws or steps anything
+differently: each purpose has its own random stream (each route's turns one of its
+own), and routes reach beyond what anyone drives, so a shorter scene is the start of
+a longer one, tick for tick.
 
 Ground truth per frame follows the released planner's conventions
 (``resworld.geometry``): the future is 6 steps of 0.5 s as per-step offsets in the
@@ -37,7 +41,7 @@ from .population import (
 )
 from .render import Renderer, default_sun
 from .roads import RoadMap, wrap_angle
-from .routes import build_route
+from .routes import Route, build_route
 from .traffic import Fleet, IdmParams, TrafficLights, TrafficLog, simulate
 
 # Ego body (the collision metric's ego rectangle) and where its centre sits relative to
@@ -46,6 +50,10 @@ EGO_SIZE_M = (4.084, 1.85, 1.56)
 EGO_CENTRE_AHEAD_M = 1.4
 AGENT_RANGE_M = 50.0  # agents within this square (planning frame) get boxes
 SPAWN_CLEARANCE_M = 12.0
+# Route points past where a vehicle looks ahead that still differ with the route's
+# length (end-point gradient and curvature smoothing); kept out of everyone's reach.
+ROUTE_TAIL_M = 10.0
+ROUTE_STREAM = 7  # spawn-key slot of the per-route streams, after the 7 named streams
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,11 +129,13 @@ class Scene:
             seed: an int or a sequence of ints (e.g. ``(dataset_seed, scene_index)``),
                 fed to ``numpy.random.SeedSequence``; equal seeds give equal scenes.
             config: world configuration (defaults to ``WorldConfig()``).
-            duration_s: scene length; ticks run 0 .. round(duration_s * 12).
+            duration_s: scene length; ticks run 0 .. round(duration_s * 12). A longer
+                scene is the same world run longer: its first ticks equal a shorter one's.
         """
         config = config or WorldConfig()
         entropy = [int(seed)] if np.isscalar(seed) else [int(x) for x in seed]
-        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(entropy).spawn(7)]
+        root = np.random.SeedSequence(entropy)
+        streams = [np.random.default_rng(s) for s in root.spawn(7)]
         r_map, r_build, r_park, r_light, r_fleet, r_ped, r_sun = streams
         road_map = RoadMap(config, r_map)
         buildings = place_buildings(road_map, r_build, config.building_fill)
@@ -135,9 +145,13 @@ class Scene:
         scene_ticks = int(round(duration_s * TICK_RATE_HZ)) + 1
         warmup_ticks = int(round(config.warmup_s * TICK_RATE_HZ))
         horizon_s = config.warmup_s + duration_s + 1.0
-        fleet, s0, v0, colours = _spawn_fleet(road_map, r_fleet, config, horizon_s)
+        params = IdmParams()
+        fleet, s0, v0, colours = _spawn_fleet(road_map, root, r_fleet, config, params, horizon_s)
         park = (parked.centre, parked.heading, parked.size[:, 0])
         log = simulate(fleet, lights, park, s0, v0, warmup_ticks, scene_ticks)
+        # the world is the same for every duration only while no vehicle sees its route's end
+        left = fleet.route_length - fleet.size[:, 0] / 2 - log.s.max(axis=0)
+        assert np.all(left > params.lookahead_m + ROUTE_TAIL_M), f"a route is too short for the scene: {left.min():.1f} m left"
 
         pedestrians = Pedestrians.generate(road_map, r_ped, config)
         times = (warmup_ticks + np.arange(scene_ticks)) / TICK_RATE_HZ
@@ -288,30 +302,61 @@ class Scene:
         return future, valid, boxes, box_valid, now, ids
 
 
-def _spawn_fleet(road_map: RoadMap, rng: np.random.Generator, config: WorldConfig,
-                 horizon_s: float) -> tuple[Fleet, np.ndarray, np.ndarray, np.ndarray]:
-    """Ego (vehicle 0) and moving vehicles on random lanes, apart from each other."""
+def _spawn_fleet(road_map: RoadMap, root: np.random.SeedSequence, rng: np.random.Generator, config: WorldConfig,
+                 params: IdmParams, horizon_s: float) -> tuple[Fleet, np.ndarray, np.ndarray, np.ndarray]:
+    """Ego (vehicle 0) and moving vehicles on random lanes, apart from each other.
+
+    Placement (lane, start, speed) draws a fixed number of values per vehicle and
+    attempt from ``rng``; each route's turns come from a stream of its own
+    (``_route_rng``) and routes are prefix-stable, so a longer ``horizon_s`` only
+    extends routes beyond where anyone drives: the world does not depend on the
+    scene's length.
+    """
     n = 1 + config.num_vehicles
     sizes = sample_vehicle_sizes(rng, n)
     sizes[0] = EGO_SIZE_M
     colours = sample_vehicle_colours(rng, n)
     desired = np.concatenate([rng.uniform(*config.ego_speed_mps, 1), rng.uniform(*config.vehicle_speed_mps, n - 1)])
-    min_length = float(desired.max()) * horizon_s + 60.0
+    v_start = rng.uniform(0.3, 1.0, n)
     routes, s_init, positions = [], [], []
     for k in range(n):
-        for _attempt in range(30):
+        # a bound on the distance driven (IDM never exceeds the desired speed by more than
+        # one tick of acceleration) plus what the vehicle looks ahead
+        reach = (desired[k] + 1.0) * horizon_s + params.lookahead_m + ROUTE_TAIL_M + sizes[k, 0]
+        for attempt in range(30):
             edge = int(rng.integers(len(road_map.edges)))
             direction = 1 if rng.random() < 0.5 else -1
             lane = int(rng.integers(2))
-            route = build_route(road_map, rng, edge, direction, lane, min_length)
-            first_stop = float(route.event_s_stop[0]) if len(route.event_s_stop) else route.length
-            s = rng.uniform(0.0, max(first_stop - 25.0, 1.0))
+            where = rng.random()
+            route = _build_route(road_map, root, k, attempt, edge, direction, lane, reach)
+            first_stop = float(route.event_s_stop[0])
+            s = where * max(first_stop - 25.0, 1.0)
+            if route.length < s + reach:
+                route = _build_route(road_map, root, k, attempt, edge, direction, lane, s + reach)
             xy, _ = route.pose_at(np.array(s))
             if all(np.linalg.norm(xy - p) > SPAWN_CLEARANCE_M for p in positions):
                 break
         routes.append(route)
         s_init.append(s)
         positions.append(xy)
-    v_init = desired * rng.uniform(0.3, 1.0, n)
-    fleet = Fleet(routes, sizes, desired, IdmParams())
-    return fleet, np.array(s_init), v_init, colours
+    fleet = Fleet(routes, sizes, desired, params)
+    return fleet, np.array(s_init), desired * v_start, colours
+
+
+def _route_rng(root: np.random.SeedSequence, vehicle: int, attempt: int) -> np.random.Generator:
+    """The turn draws of one vehicle's route, independent of every other draw."""
+    key = root.spawn_key + (ROUTE_STREAM, vehicle, attempt)
+    return np.random.default_rng(np.random.SeedSequence(root.entropy, spawn_key=key))
+
+
+def _build_route(road_map: RoadMap, root: np.random.SeedSequence, vehicle: int, attempt: int, edge: int,
+                 direction: int, lane: int, min_length_m: float) -> Route:
+    """``build_route`` from the vehicle's own stream, through at least one intersection.
+
+    The same stream with a larger ``min_length_m`` gives the same route, extended.
+    """
+    while True:
+        route = build_route(road_map, _route_rng(root, vehicle, attempt), edge, direction, lane, min_length_m)
+        if len(route.event_s_stop):
+            return route
+        min_length_m = route.length + 50.0

@@ -216,7 +216,10 @@ def simulate(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray, np.n
         must_yield = ((ev_turn == TURN_LEFT) & ~inside & (to_stop < 40.0)
                       & np.any(opposing & oncoming_near, axis=1))
         stop_gap = np.where(stop_red | must_yield, to_stop + p.min_gap_m - 0.5, np.inf)
-        end_gap = fleet.route_length - s - half_len + p.min_gap_m
+        # the end of a route is an obstacle only once it is within sight, like any other:
+        # a far end would brake everyone a little and tie the world to the scene's length
+        to_end = fleet.route_length - s - half_len
+        end_gap = np.where(to_end <= p.lookahead_m, to_end + p.min_gap_m, np.inf)
         for g in (stop_gap, end_gap):
             acc = np.minimum(acc, _idm(v, v0, g, np.zeros(n), p))
         acc = np.clip(acc, -p.max_decel, p.max_accel)

@@ -16,16 +16,25 @@ from clients.loadtest import (
     Budget,
     LoadConfig,
     RequestRecord,
+    RssSample,
     SERVER_FIELDS,
     WindowStats,
     check_target,
+    classify,
+    count_outcomes,
     is_stable,
     latency_summary,
+    linear_slope,
+    open_loop_schedule,
+    parse_metrics_rss,
+    parse_proc_rss,
     percentile,
     prepare_scenes,
+    rss_slope_mib_per_min,
     run,
     spread,
     summarize,
+    window_series,
 )
 from clients.loadtest import report
 from tests.clients.conftest import API_KEY
@@ -131,9 +140,113 @@ def test_load_config_validation_and_levels():
     assert rate.mode == "request_rate" and rate.levels() == [(3, 2.0), (3, 5.0)]
     assert LoadConfig(frame_rate_hz=2).stream_rate == "keyframe" and LoadConfig(frame_rate_hz=12).stream_rate == "12hz"
     assert LoadConfig(api_key="secret").public()["api_key"] == "***"
-    for bad in ({"concurrency": (0,)}, {"arrival": "burst"}, {"frame_rate_hz": 2, "request_rates": (1.0,)}, {"stability": 1.5}, {"transport": "grpc"}):
+    for bad in ({"concurrency": (0,)}, {"arrival": "burst"}, {"frame_rate_hz": 2, "request_rates": (1.0,)}, {"transport": "grpc"},
+                {"open_loop_rates": (0.0,)}, {"open_loop_rates": (4.0,), "request_rates": (1.0,)}, {"server_pid": 0}):
         with pytest.raises(ValueError):
             LoadConfig(**bad)
+    open_loop = LoadConfig(concurrency=(2,), open_loop_rates=(8.0, 16.0))
+    assert open_loop.mode == "open_loop" and open_loop.continuous and open_loop.levels() == [(2, 8.0), (2, 16.0)]
+    assert LoadConfig(soak=True).continuous and not LoadConfig().continuous
+
+
+def test_stability_is_a_percent():
+    """--stability 10 means 10 %, as documented; the bound names the field and its unit."""
+    assert LoadConfig(stability_pct=10.0).stability_pct == 10.0 and LoadConfig(stability_pct=0.5).stability_pct == 0.5
+    for bad in (0.0, 100.0, 150.0, -1.0):
+        with pytest.raises(ValueError, match=r"stability_pct is a percent"):
+            LoadConfig(stability_pct=bad)
+
+
+def test_cli_stability_percent_reaches_the_config(monkeypatch):
+    import argparse
+
+    from clients.loadtest import cli as lt_cli
+
+    seen = {}
+
+    def fake_run(cfg, progress):
+        seen["cfg"] = cfg
+        raise ValueError("stop here")
+
+    monkeypatch.setattr("clients.loadtest.runner.run", fake_run)
+    parser = argparse.ArgumentParser()
+    lt_cli.add_arguments(parser)
+    args = parser.parse_args(["--stability", "25", "--soak", "--server-pid", "123", "--open-loop", "4,8", "--quiet"])
+    assert lt_cli.run(args) == 2
+    cfg = seen["cfg"]
+    assert cfg.stability_pct == 25.0 and cfg.soak and cfg.server_pid == 123 and cfg.open_loop_rates == (4.0, 8.0)
+    seen.clear()
+    assert lt_cli.run(parser.parse_args(["--stability", "150", "--quiet"])) == 2
+    assert "cfg" not in seen  # refused by the config, before any run
+
+
+# --------------------------------------------------------------------------- soak and open loop, pure
+
+
+def test_open_loop_schedule_constant_and_poisson():
+    const = open_loop_schedule(4.0, 2.0, "constant", np.random.default_rng(0))
+    np.testing.assert_allclose(const, [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75])
+    poisson = open_loop_schedule(50.0, 200.0, "poisson", np.random.default_rng(1))
+    assert np.all(np.diff(poisson) > 0) and poisson[0] > 0 and poisson[-1] < 200.0
+    assert len(poisson) == pytest.approx(50 * 200, rel=0.05)  # the mean rate holds
+    gaps = np.diff(poisson)
+    assert gaps.std() / gaps.mean() == pytest.approx(1.0, rel=0.05)  # exponential gaps: cv = 1
+    again = open_loop_schedule(50.0, 200.0, "poisson", np.random.default_rng(1))
+    np.testing.assert_array_equal(poisson, again)  # seeded: the same schedule
+    with pytest.raises(ValueError):
+        open_loop_schedule(0.0, 1.0, "constant", np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        open_loop_schedule(1.0, 1.0, "burst", np.random.default_rng(0))
+
+
+def test_outcomes_are_classified_and_counted():
+    deadline = 1.0
+    records = [
+        RequestRecord(0, 0.0, 0.2, status=200),
+        RequestRecord(0, 0.0, 0.4, status=200),
+        RequestRecord(1, 0.0, 1.5, status=200),  # a reply past the deadline is a timeout
+        RequestRecord(2, 0.0, 0.01, error="503:queue_full", status=503, retry_after_s=1.0),
+        RequestRecord(3, 0.0, 0.01, error="503:queue_full", status=503),  # no Retry-After: other
+        RequestRecord(4, 0.0, 0.01, error="409:out_of_order", status=409),
+        RequestRecord(5, 0.0, 1.0, error="ReadTimeout"),
+        RequestRecord(6, 0.0, 0.01, error="ConnectError"),
+    ]
+    kinds = [classify(r, deadline) for r in records]
+    assert kinds == ["ok", "ok", "timeout", "overloaded", "other", "other", "timeout", "other"]
+    c = count_outcomes(records, deadline)
+    assert (c.sent, c.ok, c.overloaded, c.timeout, c.other) == (8, 2, 1, 2, 3)
+    assert c.by_status == {"200": 3, "409": 1, "503": 2, "ConnectError": 1, "ReadTimeout": 1}
+    assert c.accepted_p99_ms == pytest.approx(200 + 0.99 * 200)  # over the two accepted only
+    assert count_outcomes([], deadline).accepted_p99_ms is None
+
+
+def test_slope_fit_and_rss_slope():
+    assert linear_slope([0, 1, 2, 3], [1, 3, 5, 7]) == pytest.approx(2.0)
+    assert linear_slope([0, 1, 2, 3], [5, 5, 5, 5]) == pytest.approx(0.0)
+    assert linear_slope([1.0], [2.0]) is None and linear_slope([2, 2], [1, 3]) is None
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 600, 5.0)  # 10 minutes every 5 s, growing 3 MiB/min plus noise
+    rss = (200 + 3.0 * t / 60 + rng.normal(0, 0.5, t.size)) * 2**20
+    samples = [RssSample(float(a), int(b)) for a, b in zip(t, rss)]
+    assert rss_slope_mib_per_min(samples) == pytest.approx(3.0, abs=0.05)
+    assert rss_slope_mib_per_min(samples[:1]) is None
+
+
+def test_window_series_is_the_timeline():
+    windows = [summarize(_records([0.01 * (k + 1)] * 5, t0=10.0 * k), 10.0 * k, 10.0) for k in range(3)]
+    series = window_series(windows)
+    assert [w["start_s"] for w in series] == [0.0, 10.0, 20.0]
+    assert [w["p50_ms"] for w in series] == pytest.approx([10.0, 20.0, 30.0])
+    assert all(w["p99_ms"] >= w["p50_ms"] for w in series) and series[0]["throughput_fps"] == 0.5
+
+
+def test_rss_parsers():
+    status = "Name:\tuvicorn\nVmPeak:\t  900 kB\nVmRSS:\t  123456 kB\nThreads:\t4\n"
+    assert parse_proc_rss(status) == 123456 * 1024 and parse_proc_rss("Name: x\n") is None
+    metrics = "# HELP process_resident_memory_bytes Resident memory size in bytes.\n" \
+              "# TYPE process_resident_memory_bytes gauge\nprocess_resident_memory_bytes 2.5165824e+08\n"
+    assert parse_metrics_rss(metrics) == 251658240
+    assert parse_metrics_rss("resworld_frames_total 3.0\n") is None
 
 
 def test_budget_caps_requests_and_time():
@@ -204,6 +317,37 @@ def test_request_rate_constant_arrivals(server, scenes):
     (level,) = run(cfg, progress=None, scenes=scenes).levels
     _assert_sane(level)
     assert level.request_rate == 3.0 and level.summary.schedule_delay_ms["p50"] is not None
+
+
+def test_soak_runs_the_whole_time_with_a_timeline_and_rss(server, scenes):
+    cfg = _short(server, concurrency=(2,), soak=True, max_duration_s=3.0, warmup_s=0.3, window_s=0.6, max_windows=1,
+                 server_pid=server.pid, rss_interval_s=0.5)
+    result = run(cfg, progress=None, scenes=scenes)
+    (level,) = result.levels
+    # neither max_windows (1) nor the stability rule ended it: only its time did
+    assert level.stop_reason == "duration" and len(level.windows) >= 2 and not level.stable
+    assert len(level.series) == len(level.windows) and all(w["p99_ms"] >= w["p50_ms"] > 0 for w in level.series)
+    assert level.summary.ok == sum(w.ok for w in level.windows)  # summarised over every window
+    assert len(level.rss) >= 2 and all(r.rss_bytes > 10 * 2**20 for r in level.rss)
+    assert level.rss_slope_mib_per_min is not None and math.isfinite(level.rss_slope_mib_per_min)
+    text = report.table(result)
+    assert "timeline" in text and "server RSS" in text and "MiB/min" in text
+    assert json.loads(report.to_json(result))["levels"][0]["rss"][0]["rss_bytes"] > 0
+
+
+def test_open_loop_counts_outcomes(server, scenes):
+    cfg = _short(server, concurrency=(1,), open_loop_rates=(6.0,), arrival="constant", max_duration_s=2.5, warmup_s=0.2,
+                 window_s=0.5, timeout_s=10.0)
+    result = run(cfg, progress=None, scenes=scenes)
+    (level,) = result.levels
+    o = level.outcomes
+    assert level.name == "open=6/s" and level.stop_reason == "duration"
+    assert o is not None and o.sent == o.ok + o.overloaded + o.timeout + o.other and o.ok > 0
+    assert sum(o.by_status.values()) == o.sent <= level.sent and o.by_status["200"] >= o.ok
+    assert o.accepted_p99_ms is not None and o.accepted_p99_ms > 0
+    assert level.peak_sessions >= 1 and level.summary.schedule_delay_ms is not None
+    assert "open=6/s: sent" in report.table(result)
+    assert json.loads(report.to_json(result))["levels"][0]["outcomes"]["ok"] == o.ok
 
 
 def test_hard_request_cap_stops_the_run(server, scenes):

@@ -138,8 +138,12 @@ def test_sync_stream_matches_http(client, world_frames):
     http = [client.plan(frame_from_world(f, "sdk-http-twin")) for f in world_frames[:4]]
     with client.stream("sdk-ws") as stream:
         streamed = [stream.send(frame_from_world(f)) for f in world_frames[:4]]
+        again = stream.send(frame_from_world(world_frames[3]))  # a re-send (lost reply): the same answer
+        assert again.replay and again.final_waypoints == streamed[3].final_waypoints
+        changed = frame_from_world(world_frames[1])
+        changed = changed.model_copy(update={"command": "left" if changed.command != "left" else "right"})
         with pytest.raises(APIError) as err:  # a refused message is an error reply; the stream goes on
-            stream.send(frame_from_world(world_frames[1]))
+            stream.send(changed)
         assert err.value.status is None and err.value.code in ("out_of_order", "duplicate_timestamp")
         extra = stream.send(frame_from_world(world_frames[4]))
     for a, b in zip(http, streamed):

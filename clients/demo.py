@@ -1,0 +1,109 @@
+"""``resworld demo``: the service on the shipped model, synthetic scenes streamed to it in real time, the viewer.
+
+Starts ``resworld serve`` (:class:`service.process.ServerProcess`) on ``--model-dir``
+(exported first from ``weights/tiny.safetensors`` when the directory holds no model,
+as ``make export`` does), then drives synthetic scenes (``clients.world``) through it
+at their own clock, one session per scene, in a loop, and prints the viewer URL.
+Ctrl-C stops the stream and the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL_DIR = ROOT / "artifacts" / "tiny"
+DEFAULT_WEIGHTS = ROOT / "weights" / "tiny.safetensors"
+RATES = {"2hz": "keyframe", "12hz": "12hz"}  # --rate -> the world's stream name
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="exported model (exported here first if missing)")
+    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS, help="checkpoint to export when --model-dir has no model")
+    parser.add_argument("--port", type=int, default=8000, help="port the service listens on (127.0.0.1)")
+    parser.add_argument("--scenes", type=int, default=3, help="distinct synthetic scenes, streamed one after another in a loop")
+    parser.add_argument("--rate", choices=sorted(RATES), default="2hz", help="frame rate of the stream")
+    parser.add_argument("--duration-s", type=float, default=20.0, help="length of each scene")
+    parser.add_argument("--loops", type=int, default=0, help="passes over the scenes (0: until Ctrl-C)")
+
+
+def ensure_export(model_dir: Path, weights: Path, log: Callable[[str], None] = print) -> None:
+    """Export the tiny model to ``model_dir`` unless it already holds one (the Makefile's ``export`` target)."""
+    if (model_dir / "manifest.json").is_file():
+        return
+    from export import cli as export_cli
+
+    parser = argparse.ArgumentParser()
+    export_cli.add_arguments(parser)
+    if weights.is_file():
+        argv = ["--config", "tiny", "--checkpoint", str(weights), "--out", str(model_dir)]
+    else:
+        log(f"no {weights}: exporting a seeded random-init tiny model (GET /v1/model says trained: false)")
+        argv = ["--config", "tiny", "--random-init", "--seed", "0", "--out", str(model_dir)]
+    code = export_cli.run(parser.parse_args(argv))
+    if code:
+        raise SystemExit(f"export to {model_dir} failed ({code})")
+
+
+def stream_scenes(
+    url: str,
+    scenes: int,
+    rate: str,
+    duration_s: float,
+    loops: int = 0,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+    log: Callable[[str], None] = print,
+) -> int:
+    """Send every frame of ``scenes`` synthetic scenes at their own pace; returns the frames sent.
+
+    Scene ``i`` is session ``demo-i``; each pass over a scene starts with ``reset`` so its
+    clock may restart. ``sleep`` and ``clock`` pace the frames (tests pass their own).
+    """
+    from clients import ResWorldClient
+    from clients.sdk import frame_from_world
+    from clients.world import RenderConfig, Scene
+
+    with ResWorldClient(url) as client:
+        model = client.model()
+        render = RenderConfig(height=model.image_height, width=model.image_width)
+        worlds = [Scene.generate(seed=(7, i), duration_s=duration_s) for i in range(scenes)]
+        sent = 0
+        for lap in itertools.count() if loops <= 0 else range(loops):
+            for i, scene in enumerate(worlds):
+                session = f"demo-{i}"
+                start, first_t = clock(), None
+                for frame in scene.frames(RATES[rate], render=render):
+                    first_t = frame.timestamp if first_t is None else first_t
+                    wait = start + (frame.timestamp - first_t) - clock()
+                    if wait > 0:
+                        sleep(wait)
+                    reply = client.plan(frame_from_world(frame, session_id=session, reset=frame.index == 0))
+                    sent += 1
+                    if frame.index == 0:
+                        log(f"pass {lap + 1}, {session}: {reply.command}, {reply.timing.total_ms:.1f} ms per frame")
+        return sent
+
+
+def run(args: argparse.Namespace) -> int:
+    from service.process import ServerProcess
+
+    if args.scenes < 1:
+        print("resworld demo: --scenes must be >= 1", file=sys.stderr)
+        return 2
+    ensure_export(args.model_dir, args.weights)
+    try:
+        with ServerProcess(args.model_dir, port=args.port) as server:
+            print(f"viewer: {server.url}/viewer?session_id=demo-0   (sessions demo-0 .. demo-{args.scenes - 1}; Ctrl-C stops)", flush=True)
+            stream_scenes(server.url, args.scenes, args.rate, args.duration_s, args.loops)
+    except KeyboardInterrupt:
+        print("\nstopped", file=sys.stderr)
+    return 0
+
+
+__all__ = ["add_arguments", "ensure_export", "run", "stream_scenes"]
