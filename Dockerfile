@@ -2,7 +2,8 @@
 #   build:   docker build -t resworld-serve .
 #   run:     docker run -p 8000:8000 resworld-serve
 # Stage 1 exports the shipped weights to ONNX (needs torch); stage 2 is the runtime
-# (onnxruntime, FastAPI; no torch) with the exported model baked in.
+# (onnxruntime, FastAPI, the Redis/Valkey store client; no torch) with the exported
+# model baked in. deploy/k8s runs this image (docs/deploy.md).
 
 FROM python:3.11-slim AS export
 WORKDIR /src
@@ -25,13 +26,13 @@ RUN pip install --no-cache-dir '.[train,serve]' \
 
 FROM python:3.11-slim AS runtime
 WORKDIR /app
+# only what `resworld serve` imports: no bench/ or clients/, of export/ the runtime
+# loader, of model/ the config (tests/deploy/test_dockerfile.py checks the closure)
 COPY pyproject.toml README.md ./
 COPY resworld resworld
-COPY model model
-COPY export export
 COPY service service
-COPY clients clients
-COPY bench bench
+COPY export/__init__.py export/manifest.py export/runtime.py export/custom_ops.py export/
+COPY model/__init__.py model/config.py model/
 RUN pip install --no-cache-dir '.[serve]' \
  && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
  && useradd --create-home --uid 10001 resworld

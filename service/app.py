@@ -17,15 +17,17 @@ import logging
 import re
 import time
 import uuid
-from typing import Any, AsyncIterator
+from typing import Annotated, Any, AsyncIterator, Callable
 
 import msgpack
-from fastapi import APIRouter, Depends, FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 
 from export.manifest import Manifest
 from resworld import __version__
@@ -40,26 +42,31 @@ from service.errors import (
     UnsupportedMediaType,
     field_path,
 )
+from service.limits import Ticket
 from service.planner import PlanService
 from service.schemas import (
+    SESSION_ID_MAX_LENGTH,
     SESSION_ID_PATTERN,
     DeletedSession,
     ErrorResponse,
     HealthStatus,
     ModelInfo,
-    PlanRequest,
     PlanResponse,
     ReadyStatus,
     SessionInfo,
     StreamFrame,
+    plan_request_model,
 )
 from service.settings import Settings
-from service.validation import from_validation_error
+from service.validation import FIELD_CODES, from_validation_error
+from service.viewer import add_viewer_routes
 
 log = logging.getLogger("resworld.service")
 
 REQUEST_ID_HEADER = "X-Request-ID"
+REPLICA_ID_HEADER = "X-Replica-Id"
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+PARSE_OFF_LOOP_BYTES = 256 * 1024  # larger bodies are parsed on a worker thread, not the event loop
 _SESSION_ID = re.compile(SESSION_ID_PATTERN.rstrip("$") + r"\Z")
 _REQUEST_ID = re.compile(r"[A-Za-z0-9_.:-]{1,128}\Z")
 request_id_var: contextvars.ContextVar[str] = contextvars.ContextVar("resworld_request_id", default="-")
@@ -70,11 +77,12 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         400: "unparsable body (bad_json, bad_msgpack)",
         401: "missing or wrong bearer token",
         404: "unknown session or route",
+        408: "the body did not arrive within body_timeout_s (body_timeout); the connection is closed",
         409: "out-of-order or duplicate timestamp",
         413: "body, image or frame count over the limit",
         415: "unsupported content type",
-        422: "a field is invalid; `field` names it",
-        503: "not ready, queue full or session limit reached (see Retry-After)",
+        422: "a field is invalid or the model's output is not finite; `field` names it",
+        503: "not ready, overloaded, queue full, session limit or memory budget reached (see Retry-After)",
         504: "no result within request_timeout_s",
     }.items()
 }
@@ -99,8 +107,9 @@ class RequestIdMiddleware:
     """Pure ASGI: a request id (the client's ``X-Request-ID`` if sane, else new) on every reply;
     counts HTTP replies by route name and status."""
 
-    def __init__(self, app: Any):
+    def __init__(self, app: Any, replica_id: str = ""):
         self.app = app
+        self.replica = (REPLICA_ID_HEADER.lower().encode(), replica_id.encode())
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] not in ("http", "websocket"):
@@ -119,6 +128,7 @@ class RequestIdMiddleware:
                 headers = list(message.get("headers") or [])
                 if not any(k.lower() == header[0] for k, _ in headers):
                     headers.append(header)
+                headers.append(self.replica)
                 message = {**message, "headers": headers}
             await send(message)
 
@@ -139,7 +149,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     """Read the manifest (fail fast), then load and warm up the model in the background."""
     settings: Settings = app.state.settings
     manifest = Manifest.load(settings.model_dir, verify=False)
-    service = PlanService(settings, manifest)
+    service = PlanService(settings, manifest, clock=app.state.clock)
     app.state.service = service
     loader = asyncio.create_task(asyncio.to_thread(service.load), name="resworld-load")
     sweeper = asyncio.create_task(_sweep(service), name="resworld-sweep")
@@ -152,6 +162,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with contextlib.suppress(Exception):
             await loader
         await asyncio.to_thread(service.close)
+        await service.aclose()
 
 
 async def _sweep(service: PlanService) -> None:
@@ -160,10 +171,21 @@ async def _sweep(service: PlanService) -> None:
         evicted = service.store.evict_expired()
         if evicted:
             log.info("evicted %d idle sessions", evicted)
+        try:
+            written = await service.resync()
+        except Exception:  # the sweeper must outlive any one failure
+            log.exception("history store resync failed")
+            continue
+        if written:
+            log.info("wrote %d sessions back to the history store", written)
 
 
-def create_app(settings: Settings) -> FastAPI:
-    """A new app for ``settings``; nothing is shared with any other app."""
+def create_app(settings: Settings, clock: Callable[[], float] = time.monotonic) -> FastAPI:
+    """A new app for ``settings``; nothing is shared with any other app.
+
+    ``clock`` (monotonic seconds) drives session idle times and TTL eviction; tests
+    pass their own to step time instead of sleeping.
+    """
     app = FastAPI(
         title="ResWorld Serve",
         version=__version__,
@@ -171,9 +193,12 @@ def create_app(settings: Settings) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
-    app.add_middleware(RequestIdMiddleware)
+    app.state.clock = clock
+    app.add_middleware(RequestIdMiddleware, replica_id=settings.replica_name)
     _install_error_handlers(app)
-    app.include_router(_router(settings))
+    router = _router(settings)
+    app.include_router(router)
+    app.state.api_routes = list(router.routes)  # what Allow is computed from (an included router hides its routes)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
 
@@ -198,6 +223,17 @@ def _authorized(header: str | None, key: str) -> bool:
     return hmac.compare_digest(header[7:].strip().encode(), key.encode())
 
 
+SessionPath = Annotated[
+    str,
+    Path(
+        pattern=SESSION_ID_PATTERN,
+        min_length=1,
+        max_length=SESSION_ID_MAX_LENGTH,
+        description="session id: 1 to 128 of `A-Za-z0-9_.:-`, not all dots",
+    ),
+]
+
+
 def _router(settings: Settings) -> APIRouter:
     router = APIRouter()
     auth = [Depends(_auth_dependency(settings))]
@@ -205,24 +241,30 @@ def _router(settings: Settings) -> APIRouter:
         "requestBody": {
             "required": True,
             "content": {
-                "application/json": {"schema": {"$ref": "#/components/schemas/PlanRequest"}},
-                "application/msgpack": {"schema": {"$ref": "#/components/schemas/PlanRequest"}},
+                kind: {"schema": {"$ref": "#/components/schemas/PlanRequest"}}
+                for kind in ("application/json", *MSGPACK_TYPES)
             },
         }
     }
 
+    plan_model = plan_request_model(settings.max_frames_per_request)
+
     async def plan(request: Request) -> Response:
         arrival = time.perf_counter()
         service = _service(request)
-        body = await _read_body(request, settings.max_body_bytes)
-        binary = _is_msgpack(request.headers.get("content-type"))
-        req = _parse(PlanRequest, body, binary)
-        frames = [(f.session_id, f, f"frames[{i}]") for i, f in enumerate(req.frames)]
+        deadline = service.deadline_for(arrival)
         try:
-            results = await service.plan(frames, req.all_modes, arrival)
+            binary = _is_msgpack(request.headers.get("content-type"))
+            declared = _declared_length(request, settings.max_body_bytes)
+            with service.gate.admit(declared) as ticket:  # before the body is read: 503 at once when full
+                body_deadline = min(deadline, arrival + settings.body_timeout_s)
+                body = await _read_body(request, settings.max_body_bytes, ticket, body_deadline)
+                req = await _parse_off_loop(plan_model, body, binary)
+                frames = [(f.session_id, f, f"frames[{i}]") for i, f in enumerate(req.frames)]
+                results = await service.plan(frames, req.all_modes, arrival, deadline)
+                return _encode(PlanResponse(results=results), _wants_msgpack(request, binary))
         finally:
             service.metrics.latency.labels("plan").observe(time.perf_counter() - arrival)
-        return _encode(PlanResponse(results=results), _wants_msgpack(request, binary))
 
     for path, name in (("/v1/plan", "plan"), ("/plan", "plan_alias")):
         router.add_api_route(
@@ -238,19 +280,17 @@ def _router(settings: Settings) -> APIRouter:
         )
 
     @router.get("/v1/sessions/{session_id}", response_model=SessionInfo, responses=ERROR_RESPONSES, dependencies=auth)
-    async def get_session(request: Request, session_id: str, digest: bool = Query(False)) -> SessionInfo:
+    async def get_session(request: Request, session_id: SessionPath, digest: bool = Query(False)) -> SessionInfo:
         """History length, last timestamp, cached bytes of one session."""
-        _check_session_id(session_id)
-        info = _service(request).session_info(session_id, digest)
+        info = await _service(request).session_info(session_id, digest)
         if info is None:
             raise NotFound(f"no session {session_id!r}", "session_id", code="session_not_found")
         return info
 
     @router.delete("/v1/sessions/{session_id}", response_model=DeletedSession, responses=ERROR_RESPONSES, dependencies=auth)
-    async def delete_session(request: Request, session_id: str) -> DeletedSession:
+    async def delete_session(request: Request, session_id: SessionPath) -> DeletedSession:
         """Drop a session and its cached history."""
-        _check_session_id(session_id)
-        freed = await _service(request).store.delete(session_id, settings.request_timeout_s)
+        freed = await _service(request).delete_session(session_id)
         return DeletedSession(session_id=session_id, deleted=True, freed_bytes=freed)
 
     @router.get("/v1/model", response_model=ModelInfo, responses=ERROR_RESPONSES, dependencies=auth)
@@ -279,6 +319,7 @@ def _router(settings: Settings) -> APIRouter:
     async def stream(websocket: WebSocket, session_id: str) -> None:
         await _stream(websocket, session_id, settings)
 
+    add_viewer_routes(router, settings, auth)  # /viewer, GET /v1/sessions, WS /v1/sessions/{id}/watch
     return router
 
 
@@ -297,7 +338,7 @@ async def _stream(websocket: WebSocket, session_id: str, settings: Settings) -> 
     fatal: ServiceError | None = None
     if key is not None and not _authorized(websocket.headers.get("authorization"), key):
         fatal = Unauthorized()
-    elif not _SESSION_ID.match(session_id):
+    elif not _valid_session_id(session_id):
         fatal = InvalidInput(f"session id must match {SESSION_ID_PATTERN}", "session_id", code="bad_session_id")
     if fatal is not None:
         service.metrics.failures.labels(fatal.code).inc()
@@ -318,12 +359,13 @@ async def _stream(websocket: WebSocket, session_id: str, settings: Settings) -> 
         try:
             if len(data) > settings.max_body_bytes:
                 raise PayloadTooLarge(f"message of {len(data)} bytes; the limit is {settings.max_body_bytes}")
-            frame = _parse(StreamFrame, data, binary)
-            if frame.session_id is not None and frame.session_id != session_id:
-                raise InvalidInput(
-                    f"session_id {frame.session_id!r} differs from the stream's {session_id!r}", "session_id", code="session_mismatch"
-                )
-            (result,) = await service.plan([(session_id, frame, "")], frame.all_modes, arrival)
+            with service.gate.admit(len(data)):
+                frame = await _parse_off_loop(StreamFrame, data, binary)
+                if frame.session_id is not None and frame.session_id != session_id:
+                    raise InvalidInput(
+                        f"session_id {frame.session_id!r} differs from the stream's {session_id!r}", "session_id", code="session_mismatch"
+                    )
+                (result,) = await service.plan([(session_id, frame, "")], frame.all_modes, arrival)
             payload: dict[str, Any] | BaseModel = result
         except ServiceError as exc:
             status = str(exc.status)
@@ -351,26 +393,56 @@ async def _stream(websocket: WebSocket, session_id: str, settings: Settings) -> 
 # --------------------------------------------------------------------------- bodies
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+def _declared_length(request: Request, limit: int) -> int:
+    """The body size the headers declare (0 for a chunked body); 413 over ``limit`` before reading."""
     length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > limit:
+    if length is None:
+        return 0
+    if not length.isdigit():
+        raise BadRequest(f"Content-Length {length!r} is not a byte count", "content-length", code="bad_content_length")
+    if int(length) > limit:
         raise PayloadTooLarge(f"body of {length} bytes; the limit is {limit}")
+    return int(length)
+
+
+async def _read_body(request: Request, limit: int, ticket: Ticket, deadline: float) -> bytes:
+    """The whole body, within ``limit`` bytes and by ``deadline`` (``time.perf_counter``).
+
+    A body that stalls gets 408 ``body_timeout`` and its connection is closed; a client
+    that goes away mid-body is recorded as ``client_disconnected`` (not an internal error).
+    """
     chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise PayloadTooLarge(f"body over the limit of {limit} bytes")
-        chunks.append(chunk)
+    try:
+        async with asyncio.timeout(max(0.0, deadline - time.perf_counter())):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise PayloadTooLarge(f"body over the limit of {limit} bytes")
+                ticket.grow(size)
+                chunks.append(chunk)
+    except TimeoutError:
+        raise ServiceError(
+            f"the body did not arrive in time ({size} bytes received); the connection is closed",
+            code="body_timeout",
+            status=408,
+            headers={"Connection": "close"},
+        ) from None
+    except ClientDisconnect:
+        raise ServiceError("the client disconnected before its body arrived", code="client_disconnected", status=499) from None
     return b"".join(chunks)
 
 
 def _is_msgpack(content_type: str | None) -> bool:
-    kind = (content_type or "application/json").split(";")[0].strip().lower()
+    """True for a msgpack body, False for JSON; 415 for anything else, a missing type included."""
+    kind = (content_type or "").split(";")[0].strip().lower()
     if kind in MSGPACK_TYPES:
         return True
-    if kind == "application/json" or kind.endswith("+json") or kind in ("", "text/plain"):
+    if kind == "application/json" or kind.endswith("+json"):
         return False
-    raise UnsupportedMediaType(f"content type {kind!r}; send application/json or application/msgpack", "content-type")
+    shown = repr(kind) if kind else "missing"
+    raise UnsupportedMediaType(
+        f"content type {shown}; send application/json or application/msgpack (also application/x-msgpack)", "content-type"
+    )
 
 
 def _wants_msgpack(request: Request, binary: bool) -> bool:
@@ -380,6 +452,13 @@ def _wants_msgpack(request: Request, binary: bool) -> bool:
     if "application/json" in accept:
         return False
     return binary
+
+
+async def _parse_off_loop(model: type[BaseModel], body: bytes, binary: bool) -> Any:
+    """:func:`_parse`, on a worker thread for a large body so the event loop keeps serving."""
+    if len(body) > PARSE_OFF_LOOP_BYTES:
+        return await asyncio.to_thread(_parse, model, body, binary)
+    return _parse(model, body, binary)
 
 
 def _parse(model: type[BaseModel], body: bytes, binary: bool) -> Any:
@@ -392,14 +471,23 @@ def _parse(model: type[BaseModel], body: bytes, binary: bool) -> Any:
         try:
             return model.model_validate(data)
         except ValidationError as exc:
-            raise from_validation_error(exc) from None
+            raise _invalid(exc) from None
     try:
         return model.model_validate_json(body)
     except ValidationError as exc:
         first = exc.errors(include_url=False, include_input=False)[0]
         if first["type"] == "json_invalid":
             raise BadRequest(f"body is not valid JSON: {first['msg']}", code="bad_json") from None
-        raise from_validation_error(exc) from None
+        raise _invalid(exc) from None
+
+
+def _invalid(exc: ValidationError) -> ServiceError:
+    """A validation error as a client error; a frame list over the limit is 413, not 422."""
+    first = exc.errors(include_url=False, include_input=False)[0]
+    if first["type"] == "too_long" and tuple(first["loc"]) == ("frames",):
+        limit = (first.get("ctx") or {}).get("max_length")
+        return PayloadTooLarge(f"more than {limit} frames in one request", "frames", code="too_many_frames")
+    return from_validation_error(exc)
 
 
 def _encode(reply: BaseModel, binary: bool) -> Response:
@@ -408,9 +496,8 @@ def _encode(reply: BaseModel, binary: bool) -> Response:
     return Response(reply.model_dump_json(), media_type="application/json")
 
 
-def _check_session_id(session_id: str) -> None:
-    if not _SESSION_ID.match(session_id):
-        raise InvalidInput(f"session id must match {SESSION_ID_PATTERN}", "session_id", code="bad_session_id")
+def _valid_session_id(session_id: str) -> bool:
+    return len(session_id) <= SESSION_ID_MAX_LENGTH and _SESSION_ID.match(session_id) is not None
 
 
 # --------------------------------------------------------------------------- errors
@@ -434,13 +521,22 @@ def _install_error_handlers(app: FastAPI) -> None:
         err = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
         loc = [p for p in err.get("loc", ()) if p not in ("path", "query", "header", "body")]
         path = field_path(loc) or None
-        return reply(request, InvalidInput(f"{path or 'request'}: {err.get('msg')}", path))
+        named = [p for p in loc if isinstance(p, str)]
+        code = next((FIELD_CODES[p] for p in reversed(named) if p in FIELD_CODES), "invalid_field")
+        return reply(request, InvalidInput(f"{path or 'request'}: {err.get('msg')}", path, code=code))
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # one path may have several routes (GET and DELETE /v1/sessions/{id}): Allow lists them all
+            allowed = _allowed_methods(request)
+            headers["Allow"] = ", ".join(allowed)
+            if request.method == "OPTIONS":
+                return Response(status_code=204, headers={**headers, "Allow": ", ".join(allowed + ["OPTIONS"])})
         codes = {404: "not_found", 405: "method_not_allowed"}
         err = ServiceError(str(exc.detail), code=codes.get(exc.status_code, "http_error"), status=exc.status_code)
-        err.headers = dict(exc.headers or {})
+        err.headers = headers
         return reply(request, err)
 
     @app.exception_handler(Exception)
@@ -451,13 +547,24 @@ def _install_error_handlers(app: FastAPI) -> None:
         return response
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app answers at this request's path."""
+    methods: set[str] = set()
+    scope = {**request.scope, "method": "GET", "type": "http"}
+
+    for route in [*request.app.router.routes, *request.app.state.api_routes]:
+        if getattr(route, "methods", None) and route.matches(scope)[0] != Match.NONE:
+            methods.update(route.methods)
+    return sorted(methods)
+
+
 def _openapi(app: FastAPI) -> dict[str, Any]:
     """FastAPI's schema plus the request models that routes parse themselves (JSON or msgpack)."""
     if app.openapi_schema:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     components = schema.setdefault("components", {}).setdefault("schemas", {})
-    for model in (PlanRequest, StreamFrame):
+    for model in (plan_request_model(app.state.settings.max_frames_per_request), StreamFrame):
         part = model.model_json_schema(ref_template="#/components/schemas/{model}")
         for name, sub in part.pop("$defs", {}).items():
             components.setdefault(name, sub)

@@ -1,7 +1,11 @@
 """Image decoding for the service: JPEG via simplejpeg (libjpeg-turbo), PNG via Pillow.
 
-The header is read first, so an oversized or wrong-sized image is refused before
-any pixel is decoded. Output is always uint8 RGB (H, W, 3), C-contiguous.
+The header is read first (for PNG by this module, before Pillow opens the file), so
+an oversized or wrong-sized image is refused before any pixel is decoded. Only colour
+images are taken: 8-bit RGB PNG and YCbCr/RGB JPEG; grayscale, alpha, palette,
+16-bit and CMYK images are refused rather than silently converted (the model was
+trained on RGB camera frames, and a silent conversion hides a client bug). Output is
+always uint8 RGB (H, W, 3), C-contiguous.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from service.errors import InvalidInput, PayloadTooLarge
 
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_COLORSPACES = ("YCbCr", "RGB")
+PNG_COLOR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale + alpha", 6: "RGBA"}
 
 
 def image_format(data: bytes) -> str | None:
@@ -42,28 +48,47 @@ def _check_size(width: int, height: int, expected_hw: tuple[int, int], max_pixel
         )
 
 
+def png_header(data: bytes, field: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk, read without Pillow."""
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise InvalidInput("undecodable PNG: no IHDR chunk after the signature", field, code="bad_image")
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return width, height, data[24], data[25]
+
+
 def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, field: str) -> np.ndarray:
     """Decode JPEG or PNG bytes to uint8 RGB (H, W, 3) of exactly ``expected_hw``."""
     kind = image_format(data)
     if kind == "jpeg":
         try:
-            height, width, _, _ = simplejpeg.decode_jpeg_header(data)
+            height, width, colorspace, _ = simplejpeg.decode_jpeg_header(data)
         except ValueError as exc:
             raise InvalidInput(f"undecodable JPEG: {exc}", field, code="bad_image") from None
         _check_size(width, height, expected_hw, max_pixels, field)
+        if colorspace not in JPEG_COLORSPACES:
+            raise InvalidInput(
+                f"JPEG colour space {colorspace}; the model takes colour (YCbCr or RGB) images", field, code="bad_image"
+            )
         try:
             pixels = simplejpeg.decode_jpeg(data, colorspace="RGB")
         except ValueError as exc:
             raise InvalidInput(f"undecodable JPEG: {exc}", field, code="bad_image") from None
         return np.ascontiguousarray(pixels)
     if kind == "png":
+        width, height, depth, color = png_header(data, field)
+        _check_size(width, height, expected_hw, max_pixels, field)
+        if (depth, color) != (8, 2):
+            raise InvalidInput(
+                f"PNG is {depth}-bit {PNG_COLOR_TYPES.get(color, f'colour type {color}')}; "
+                "the model takes 8-bit RGB: convert on the client",
+                field,
+                code="bad_image",
+            )
         try:
             with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
-                width, height = img.size
-                _check_size(width, height, expected_hw, max_pixels, field)
+                if img.size != (width, height) or img.mode != "RGB":
+                    raise InvalidInput("undecodable PNG: the header and the image disagree", field, code="bad_image")
                 img.load()
-                if img.mode != "RGB":
-                    img = img.convert("RGB")
                 pixels = np.asarray(img, dtype=np.uint8)
         except (InvalidInput, PayloadTooLarge):
             raise

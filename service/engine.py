@@ -5,7 +5,8 @@ cached history frames chosen for it), gathers jobs of different sessions into on
 onnxruntime batch on a worker thread, and hands back :class:`PlanOutput` s (the
 trajectories plus the new frame's cacheable stage output).
 
-Stage I/O follows ``docs/architecture.md``:
+Stage I/O follows ``docs/architecture.md``; what differs between the two temporal
+modes lives in one small strategy each (:class:`WarpMode`, :class:`ProjectMode`):
 
 * ``warp``: image and bev stage for the new frame only (``cam_to_target = cam_to_ego``);
   the head gets the T BEVs with ``frame_to_current = inv(E_t) @ E_f``. Cache: ``bev``.
@@ -15,18 +16,23 @@ Stage I/O follows ``docs/architecture.md``:
 
 A history slot with no suitable frame (``None``) is filled by the current frame,
 as the released code does at a scene start.
+
+:class:`CachedFrame` is the one cached-entry type: what a session keeps per frame in
+memory, and (``to_bytes`` / ``from_bytes``, lossless) what an external history store
+holds.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import json
 import logging
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, ClassVar, Sequence
 
 import numpy as np
 
@@ -36,7 +42,6 @@ from service.errors import InternalError, Timeout, Unavailable
 
 log = logging.getLogger("resworld.service.engine")
 
-FEATURE_NAME = {"warp": "bev", "project": "frustum"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +80,48 @@ class CachedFrame:
     def arrays(self) -> tuple[np.ndarray | None, ...]:
         return (self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran)
 
+    ARRAY_FIELDS: ClassVar[tuple[str, ...]] = (
+        "ego_to_global", "can_bus_row", "features", "intrinsics", "cam_to_ego", "post_rot", "post_tran",
+    )  # fmt: skip
+    MAGIC: ClassVar[bytes] = b"RWCF1\n"
+
+    def to_bytes(self) -> bytes:
+        """Lossless: a JSON header (timestamp, each array's dtype and shape) then the raw arrays."""
+        arrays = [(name, getattr(self, name)) for name in self.ARRAY_FIELDS]
+        header = {
+            "timestamp": self.timestamp,
+            "arrays": [None if a is None else [name, a.dtype.str, list(a.shape)] for name, a in arrays],
+        }
+        head = json.dumps(header).encode()
+        parts = [self.MAGIC, len(head).to_bytes(4, "little"), head]
+        parts += [np.ascontiguousarray(a).tobytes() for _, a in arrays if a is not None]
+        return b"".join(parts)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "CachedFrame":
+        """The inverse of :meth:`to_bytes` (arrays own their memory); ValueError on a foreign blob."""
+        if not data.startswith(cls.MAGIC):
+            raise ValueError("not a cached frame (bad magic)")
+        at = len(cls.MAGIC)
+        size = int.from_bytes(data[at : at + 4], "little")
+        header = json.loads(data[at + 4 : at + 4 + size])
+        at += 4 + size
+        fields: dict[str, np.ndarray | None] = {name: None for name in cls.ARRAY_FIELDS}
+        for spec in header["arrays"]:
+            if spec is None:
+                continue
+            name, dtype, shape = spec
+            dt = np.dtype(dtype)
+            count = int(np.prod(shape, dtype=np.int64))
+            end = at + count * dt.itemsize
+            if end > len(data) or name not in fields:
+                raise ValueError(f"cached frame blob is truncated or has an unknown array {name!r}")
+            fields[name] = np.frombuffer(data, dt, count, at).reshape(shape).copy()
+            at = end
+        if at != len(data):
+            raise ValueError("cached frame blob has trailing bytes")
+        return cls(timestamp=float(header["timestamp"]), **fields)  # type: ignore[arg-type]
+
 
 @dataclass(eq=False)
 class PlanJob:
@@ -83,6 +130,7 @@ class PlanJob:
     frame: FrameInput
     history: Sequence[CachedFrame | None]
     enqueued: float = 0.0  # time.perf_counter() at submit
+    want_heatmap: bool = False  # someone watches the session: also return PlanOutput.heatmap
 
 
 @dataclass(eq=False)
@@ -95,6 +143,25 @@ class PlanOutput:
     bev_ms: float
     head_ms: float
     batch_size: int
+    # (Hb, Wb) float32 per-cell L2 norm over channels of the head's slot-0 BEV (warp: the new
+    # frame's bev; project: bev[b, 0]); only for a job with want_heatmap
+    heatmap: np.ndarray | None = None
+
+    def non_finite(self) -> str | None:
+        """The first output that holds a NaN or infinity (``None`` when all are finite).
+
+        Checked before a frame is committed: a non-finite cached feature would poison
+        every later plan of its session.
+        """
+        named = (
+            ("final_trajectory", self.final_trajectory),
+            ("prior_trajectory", self.prior_trajectory),
+            ("cached features (the frame's bev or frustum)", self.cached.features),
+        )
+        for name, array in named:
+            if not np.isfinite(array).all():
+                return name
+        return None
 
 
 @dataclass(frozen=True)
@@ -112,6 +179,88 @@ class _Pending:
 
 
 _STOP = object()
+
+
+@dataclass(frozen=True, eq=False)
+class NewFrames:
+    """The new frames of one batch, stacked, and their image-stage output."""
+
+    frames: list[FrameInput]
+    intrinsics: np.ndarray  # (B, N, 3, 3)
+    cam_to_ego: np.ndarray  # (B, N, 4, 4)
+    post_rot: np.ndarray  # (B, N, 3, 3)
+    post_tran: np.ndarray  # (B, N, 3)
+    frustum: np.ndarray  # (B, N, C, D, Wf)
+
+
+RunGraph = Callable[..., dict[str, np.ndarray]]
+
+
+class WarpMode:
+    """``warp``: a frame's BEV is computed once, in its own ego frame, and cached; the head
+    warps the history BEVs into the current frame (its ``frame_to_current`` input)."""
+
+    name = "warp"
+
+    def head_bev(self, run: RunGraph, jobs: Sequence[PlanJob], new: NewFrames) -> tuple[np.ndarray, np.ndarray]:
+        """(the head's BEV input (B, T, E, Hb, Wb), the per-frame features to cache (B, ...))."""
+        bev = run(
+            "bev_stage",
+            frustum=new.frustum,
+            intrinsics=new.intrinsics,
+            cam_to_target=new.cam_to_ego,
+            post_rot=new.post_rot,
+            post_tran=new.post_tran,
+        )["bev"]  # (B, E, Hb, Wb)
+        stacked = np.stack([np.stack([bev[b]] + [h.features if h else bev[b] for h in job.history]) for b, job in enumerate(jobs)])
+        return stacked, bev
+
+    def cached(self, frame: FrameInput, features: np.ndarray) -> CachedFrame:
+        return CachedFrame(frame.timestamp, frame.ego_to_global, frame.can_bus_row, features.copy())
+
+
+class ProjectMode:
+    """``project`` (the released code's behaviour): a frame's frustum features are cached
+    with its calibration; every plan projects all T frames into the current ego frame."""
+
+    name = "project"
+
+    def head_bev(self, run: RunGraph, jobs: Sequence[PlanJob], new: NewFrames) -> tuple[np.ndarray, np.ndarray]:
+        # slot 0 and every stand-in use the new frame; the rest their cached frustum + calibration
+        fr, intr, c2t, prot, ptran = [], [], [], [], []
+        for b, job in enumerate(jobs):
+            e_t = job.frame.ego_to_global
+            for h in [None, *job.history]:
+                fr.append(new.frustum[b] if h is None else h.features)
+                intr.append(new.intrinsics[b] if h is None else h.intrinsics)
+                prot.append(new.post_rot[b] if h is None else h.post_rot)
+                ptran.append(new.post_tran[b] if h is None else h.post_tran)
+                e_f, cams = (e_t, new.cam_to_ego[b]) if h is None else (h.ego_to_global, h.cam_to_ego)
+                c2t.append(cameras_to_current(e_t, e_f, cams))  # (N, 4, 4) float64
+        bev = run(
+            "bev_stage",
+            frustum=np.stack(fr),
+            intrinsics=np.stack(intr),
+            cam_to_target=np.stack(c2t),
+            post_rot=np.stack(prot),
+            post_tran=np.stack(ptran),
+        )["bev"]  # (B * T, E, Hb, Wb)
+        return bev.reshape(len(jobs), -1, *bev.shape[1:]), new.frustum
+
+    def cached(self, frame: FrameInput, features: np.ndarray) -> CachedFrame:
+        return CachedFrame(
+            frame.timestamp,
+            frame.ego_to_global,
+            frame.can_bus_row,
+            features.copy(),  # own the memory: a view would pin the whole batch
+            intrinsics=frame.intrinsics,
+            cam_to_ego=frame.cam_to_ego,
+            post_rot=frame.post_rot,
+            post_tran=frame.post_tran,
+        )
+
+
+TEMPORAL_MODES: dict[str, WarpMode | ProjectMode] = {"warp": WarpMode(), "project": ProjectMode()}
 
 
 class Engine:
@@ -139,7 +288,8 @@ class Engine:
         self.runtime = runtime
         self.manifest = runtime.manifest
         self.temporal_mode = self.manifest.temporal_mode
-        assert self.temporal_mode in FEATURE_NAME, f"unknown temporal mode {self.temporal_mode!r}"
+        assert self.temporal_mode in TEMPORAL_MODES, f"unknown temporal mode {self.temporal_mode!r}"
+        self.mode = TEMPORAL_MODES[self.temporal_mode]
         self.num_frames = int(self.manifest.num_frames)
         self.max_batch_size = max_batch_size
         self.max_queue_delay_s = max_queue_delay_s
@@ -251,37 +401,9 @@ class Engine:
         )["frustum"]  # (B, N, C, D, Wf)
         t_image = time.perf_counter()
 
+        new = NewFrames(frames, intrinsics, cam_to_ego, post_rot, post_tran, frustum)
+        bev, cached_features = self.mode.head_bev(self._run, jobs, new)  # (B, T, E, Hb, Wb), (B, ...)
         poses = [[j.frame.ego_to_global] + [h.ego_to_global if h else j.frame.ego_to_global for h in j.history] for j in jobs]
-        if self.temporal_mode == "warp":
-            new = self._run(
-                "bev_stage", frustum=frustum, intrinsics=intrinsics, cam_to_target=cam_to_ego, post_rot=post_rot, post_tran=post_tran
-            )["bev"]  # (B, E, Hb, Wb)
-            bev = np.stack(
-                [np.stack([new[b]] + [h.features if h else new[b] for h in job.history]) for b, job in enumerate(jobs)]
-            )  # (B, T, E, Hb, Wb)
-            cached_features = new
-        else:
-            # slot 0 and every stand-in use the new frame; the rest their cached frustum + calibration
-            fr, intr, c2t, prot, ptran = [], [], [], [], []
-            for b, job in enumerate(jobs):
-                e_t = job.frame.ego_to_global
-                for h in [None, *job.history]:
-                    fr.append(frustum[b] if h is None else h.features)
-                    intr.append(intrinsics[b] if h is None else h.intrinsics)
-                    prot.append(post_rot[b] if h is None else h.post_rot)
-                    ptran.append(post_tran[b] if h is None else h.post_tran)
-                    e_f, cams = (e_t, cam_to_ego[b]) if h is None else (h.ego_to_global, h.cam_to_ego)
-                    c2t.append(cameras_to_current(e_t, e_f, cams))  # (N, 4, 4) float64
-            out = self._run(
-                "bev_stage",
-                frustum=np.stack(fr),
-                intrinsics=np.stack(intr),
-                cam_to_target=np.stack(c2t),
-                post_rot=np.stack(prot),
-                post_tran=np.stack(ptran),
-            )["bev"]  # (B * T, E, Hb, Wb)
-            bev = out.reshape(len(jobs), self.num_frames, *out.shape[1:])
-            cached_features = frustum
         t_bev = time.perf_counter()
 
         can_bus = np.stack(
@@ -304,18 +426,7 @@ class Engine:
             self.on_batch(stats)
         outputs = []
         for b, job in enumerate(jobs):
-            f = job.frame
-            project = self.temporal_mode == "project"
-            cached = CachedFrame(
-                timestamp=f.timestamp,
-                ego_to_global=f.ego_to_global,
-                can_bus_row=f.can_bus_row,
-                features=cached_features[b].copy(),  # own the memory: a view would pin the whole batch
-                intrinsics=f.intrinsics if project else None,
-                cam_to_ego=f.cam_to_ego if project else None,
-                post_rot=f.post_rot if project else None,
-                post_tran=f.post_tran if project else None,
-            )
+            cached = self.mode.cached(job.frame, cached_features[b])
             outputs.append(
                 PlanOutput(
                     prior_trajectory=np.asarray(head["prior_trajectory"][b], dtype=np.float64),
@@ -326,6 +437,7 @@ class Engine:
                     bev_ms=stats.bev_s * 1e3,
                     head_ms=stats.head_s * 1e3,
                     batch_size=len(jobs),
+                    heatmap=np.sqrt(np.square(bev[b, 0], dtype=np.float32).sum(axis=0)) if job.want_heatmap else None,
                 )
             )
         return outputs
@@ -347,7 +459,7 @@ class Engine:
             post_rot=np.repeat(np.eye(3)[None], n, 0),
             post_tran=np.zeros((n, 3)),
             ego_to_global=pose,
-            can_bus_row=can_bus_row(pose),
+            can_bus_row=can_bus_row(pose, rotation=m.can_bus_rotation),
         )
 
     def warm_up(self, batch_sizes: Sequence[int] = (1,)) -> None:

@@ -13,9 +13,19 @@ request_latency_seconds{endpoint}    histogram  end to end per request / websock
 batch_size                           histogram  frames per onnxruntime batch
 active_sessions                      gauge      live sessions
 cached_bytes                         gauge      memory held by cached stage outputs
+cached_bytes_budget                  gauge      max_cached_bytes: the budget cached_bytes stays under
+replays_total                        counter    re-sent frames answered from the replay window
+inflight_requests                    gauge      plan requests admitted and not yet answered
+inflight_bytes                       gauge      bytes of their bodies
+store_up                             gauge      1 while the history store answers
+store_errors_total{op}               counter    failed store reads, writes, pings
+store_conflicts_total                counter    commits lost to another replica (409 session_conflict)
+store_seconds{op}                    histogram  store operation time
 queue_depth                          gauge      frames waiting for the engine
-session_evictions_total{reason}      counter    ttl
+session_evictions_total{reason}      counter    ttl, budget
 ready                                gauge      1 once loaded and warmed up
+watchers                             gauge      open watch connections (WS /v1/sessions/{id}/watch)
+watch_dropped_frames_total           counter    frames a slow watcher lost (oldest first); the session never waits
 ==================================  =========  ==========================================
 """
 
@@ -52,9 +62,25 @@ class Metrics:
         self.batch_size = Histogram("resworld_batch_size", "Frames per onnxruntime batch", buckets=[s for s in sizes if s <= max_batch_size], registry=r)
         self.active_sessions = Gauge("resworld_active_sessions", "Live sessions", registry=r)
         self.cached_bytes = Gauge("resworld_cached_bytes", "Bytes held by cached stage outputs", registry=r)
+        self.cached_bytes_budget = Gauge("resworld_cached_bytes_budget", "max_cached_bytes: budget of cached_bytes", registry=r)
+        self.replays = Counter("resworld_replays_total", "Re-sent frames answered from the replay window", registry=r)
+        self.inflight_requests = Gauge("resworld_inflight_requests", "Plan requests admitted and not yet answered", registry=r)
+        self.inflight_bytes = Gauge("resworld_inflight_bytes", "Bytes of the admitted plan bodies", registry=r)
+        self.store_up = Gauge("resworld_store_up", "1 while the history store answers (always 1 for the in-process store)", registry=r)
+        self.store_errors = Counter("resworld_store_errors_total", "Failed history-store operations", ["op"], registry=r)
+        self.store_conflicts = Counter(
+            "resworld_store_conflicts_total", "Commits refused because another replica committed the session first", registry=r
+        )
+        self.store_seconds = Histogram(
+            "resworld_store_seconds", "History-store operation time (read, write, ping)", ["op"], buckets=STAGE_BUCKETS, registry=r
+        )
         self.queue_depth = Gauge("resworld_queue_depth", "Frames waiting for the engine", registry=r)
         self.evictions = Counter("resworld_session_evictions_total", "Evicted sessions by reason", ["reason"], registry=r)
         self.ready = Gauge("resworld_ready", "1 once the model is loaded and warmed up", registry=r)
+        self.watchers = Gauge("resworld_watchers", "Open watch connections", registry=r)
+        self.watch_dropped = Counter(
+            "resworld_watch_dropped_frames_total", "Frames slow watchers lost (oldest first)", registry=r
+        )
 
     def bind(self, sessions: Callable[[], int], cached_bytes: Callable[[], int], queue_depth: Callable[[], int]) -> None:
         """Gauges read at scrape time from the live objects."""

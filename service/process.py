@@ -30,6 +30,18 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def stop_process(process: subprocess.Popen | None, timeout_s: float) -> None:
+    """Terminate ``process`` and wait ``timeout_s`` for it, then kill it (nothing if it already exited)."""
+    if process is None or process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(5)
+
+
 def rss_bytes(pid: int) -> dict[str, int]:
     """VmRSS, VmHWM (peak) and RssAnon of a process, bytes, from /proc/PID/status."""
     out = {}
@@ -57,6 +69,7 @@ class ServerProcess:
             (the benchmark's ``python -m bench.serve_patched ... --``).
         ready_timeout_s: how long start-up may take before ``TimeoutError``.
         stop_timeout_s: how long a terminated server may take to exit before it is killed.
+        port: the port to listen on (default: a free one); a restart on the same port passes the old one.
     """
 
     def __init__(
@@ -67,13 +80,14 @@ class ServerProcess:
         launcher: Sequence[str] | None = None,
         ready_timeout_s: float = 180.0,
         stop_timeout_s: float = 15.0,
+        port: int | None = None,
     ):
         self.model_dir = Path(model_dir)
         self.settings = dict(settings or {})
         self.launcher = list(launcher or [sys.executable, "-m", "resworld.cli", "serve"])
         self.ready_timeout_s = ready_timeout_s
         self.stop_timeout_s = stop_timeout_s
-        self.port = free_port()
+        self.port = free_port() if port is None else port
         self.url = f"http://127.0.0.1:{self.port}"
         self.ws_url = f"ws://127.0.0.1:{self.port}"
         self.process: subprocess.Popen | None = None
@@ -117,13 +131,7 @@ class ServerProcess:
         self._fail(TimeoutError(f"server on {self.url} not ready after {self.ready_timeout_s:g} s: {self.log_tail()}"))
 
     def __exit__(self, *exc) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(self.stop_timeout_s)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(5)
+        stop_process(self.process, self.stop_timeout_s)
         self._log.close()
 
     def _fail(self, error: Exception) -> NoReturn:

@@ -24,11 +24,14 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 
-SESSION_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,128}$"
-COMMANDS = ("right", "left", "straight")  # index order of the model's modes
-ResetReason = Literal["session_start", "gap", "pose_jump", "client_reset"]
+from model.config import COMMANDS  # index order of the model's modes; model.config is torch-free
+
+# 1 .. 128 of [A-Za-z0-9_.:-], not all dots ("." and ".." are path segments, not ids)
+SESSION_ID_PATTERN = r"^\.*[A-Za-z0-9_:-][A-Za-z0-9_.:-]*$"
+SESSION_ID_MAX_LENGTH = 128
+ResetReason = Literal["session_start", "gap", "pose_jump", "client_reset", "evicted"]
 CommandName = Literal["right", "left", "straight"]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -37,7 +40,15 @@ Matrix3 = Annotated[list[Vector3], Field(min_length=3, max_length=3)]
 Row4 = Annotated[list[Finite], Field(min_length=4, max_length=4)]
 Matrix4 = Annotated[list[Row4], Field(min_length=4, max_length=4)]
 EgoStatus = Annotated[list[Finite], Field(min_length=9, max_length=9)]
-SessionId = Annotated[str, Field(pattern=SESSION_ID_PATTERN, description="session id, `^[A-Za-z0-9_.:-]{1,128}$`")]
+SessionId = Annotated[
+    str,
+    Field(
+        pattern=SESSION_ID_PATTERN,
+        min_length=1,
+        max_length=SESSION_ID_MAX_LENGTH,
+        description="session id: 1 to 128 of `A-Za-z0-9_.:-`, not all dots",
+    ),
+]
 Waypoints = Annotated[list[list[float]], Field(description="(6, 2) cumulative waypoints, planning frame, metres")]
 
 
@@ -47,10 +58,13 @@ def command_index(command: str | int) -> int:
 
 
 class _Wire(BaseModel):
-    """Shared config: unknown fields are errors; bytes travel as base64 in JSON."""
+    """Shared config: unknown fields are errors; no coercion between types (strict: a
+    timestamp ``"3.0"`` or ``true`` is refused, an int is a valid float); bytes travel as
+    base64 strings in JSON and as bin in msgpack (a str there is refused)."""
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         val_json_bytes="base64",
         ser_json_bytes="base64",
         protected_namespaces=(),
@@ -91,6 +105,26 @@ class CameraInput(_Wire):
         return self
 
 
+class LoggedPose(_Wire):
+    """An ego pose as a log records it: translation and rotation quaternion, the sign kept.
+
+    For the CAN-bus vector of models trained on the released pipeline: its [3:7]
+    entries repeat the logged quaternion's scalar part, sign included, which a 4x4
+    matrix cannot carry; and it describes the LiDAR keyframe's pose, not the key camera's.
+    """
+
+    translation: Vector3 = Field(description="ego position in the global frame, metres")
+    rotation: Row4 = Field(description="ego-to-global rotation quaternion (w, x, y, z) as logged, unit norm")
+
+    @field_validator("rotation")
+    @classmethod
+    def _unit(cls, value: list[float]) -> list[float]:
+        norm = sum(v * v for v in value) ** 0.5
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"rotation must be a unit quaternion (w, x, y, z), got norm {norm:.6g}")
+        return value
+
+
 class FrameBase(_Wire):
     """The fields every frame carries, whatever the endpoint."""
 
@@ -103,6 +137,11 @@ class FrameBase(_Wire):
     ego_status: EgoStatus | None = Field(
         None,
         description="optional 9 values in ego axes: acceleration xyz (m/s^2), rotation rate xyz (rad/s), velocity xyz (m/s)",
+    )
+    can_bus_pose: LoggedPose | None = Field(
+        None,
+        description="optional ego pose the CAN-bus vector is built from, as logged (nuScenes: the LIDAR_TOP "
+        "keyframe's ego_pose record); default ego_to_global",
     )
     reset: bool = Field(False, description="drop the session's history before this frame (any timestamp is accepted)")
 
@@ -131,6 +170,16 @@ class PlanRequest(_Wire):
     all_modes: bool = Field(False, description="also return the trajectories of all three command modes")
 
 
+def plan_request_model(max_frames: int) -> type[PlanRequest]:
+    """``PlanRequest`` whose frame list is refused past ``max_frames`` while it is parsed,
+    so that a body with 10 000 frames gets 413 before any frame's contents are read."""
+    frames = Annotated[
+        list[PlanFrame],
+        Field(min_length=1, max_length=max_frames, description="frames to plan; replies come back in this order"),
+    ]
+    return create_model("PlanRequest", __base__=PlanRequest, __doc__=PlanRequest.__doc__, frames=(frames, ...))
+
+
 class StreamFrame(FrameBase):
     """One websocket message on ``/v1/sessions/{id}/stream``; the session comes from the path."""
 
@@ -153,13 +202,30 @@ class HistorySlot(_Wire):
     target_timestamp: float = Field(description="the time this slot wanted (s)")
     timestamp: float = Field(description="the time of the frame used (s); the current frame's when it stood in")
     stand_in: bool = Field(description="no cached frame was within tolerance, so the current frame stood in")
+    thinned: bool = Field(
+        False,
+        description="frames near the target were dropped by the per-session frame cap (max_frames_per_session), "
+        "so the frame used may not be the nearest one the client sent",
+    )
 
 
 class HistoryInfo(_Wire):
     frames: list[HistorySlot]
     reset: bool = Field(description="the session's history was dropped before this frame")
-    reset_reason: ResetReason | None = Field(None, description="why: session_start, gap, pose_jump, client_reset")
+    reset_reason: ResetReason | None = Field(
+        None, description="why: session_start, gap, pose_jump, client_reset, evicted (the byte budget dropped the idle session)"
+    )
     history_length: int = Field(description="frames cached in the session after this frame")
+    source: Literal["memory", "store", "none"] | None = Field(
+        None,
+        description="where the session's history came from: this replica's memory, the shared store "
+        "(the replica lacked the session or its copy was behind), or none (a new session)",
+    )
+    store: Literal["local", "written", "degraded"] | None = Field(
+        None,
+        description="the commit: local (in-process store), written (the shared store has it), degraded "
+        "(the shared store was unreachable: this replica's memory only, written back when it returns)",
+    )
 
 
 class Timing(_Wire):
@@ -192,6 +258,9 @@ class FrameResult(_Wire):
     history: HistoryInfo
     timing: Timing
     model: ModelRef
+    replay: bool = Field(
+        False, description="this frame re-sent a committed one (same timestamp and content): the first reply, nothing changed"
+    )
 
 
 class PlanResponse(_Wire):
@@ -205,8 +274,10 @@ class SessionInfo(_Wire):
     cached_bytes: int = Field(description="memory held by the cached stage outputs")
     frames_seen: int = Field(description="frames accepted since the session started")
     resets: int = Field(description="history resets since the session started (the first frame counts)")
-    idle_s: float = Field(description="seconds since the session was last used")
-    expires_in_s: float = Field(description="seconds until idle eviction")
+    idle_s: float | None = Field(description="seconds since the session was last used (null: not held by this replica)")
+    expires_in_s: float | None = Field(description="seconds until idle eviction (null: not held by this replica)")
+    version: int = Field(0, description="commits of the session (the history store's version)")
+    source: Literal["memory", "store"] = Field("memory", description="this replica's hot copy, or the shared store")
     digest: str | None = Field(None, description="sha256 over the session state, with ?digest=true")
 
 
@@ -216,13 +287,30 @@ class DeletedSession(_Wire):
     freed_bytes: int
 
 
+class SessionSummary(_Wire):
+    session_id: str
+    last_timestamp: float | None = Field(description="timestamp of the newest frame (s)")
+    history_length: int = Field(description="cached frames")
+    watchers: int = Field(description="open watch connections of this session")
+
+
+class SessionList(_Wire):
+    """The live sessions of the replica that answers (behind a router: that replica's share)."""
+
+    sessions: list[SessionSummary]
+
+
 class ModelInfo(_Wire):
     name: str
     version: str
     hash: str
     trained: bool = Field(description="false for a random-init export")
     weights_source: str
-    weights_sha256: str
+    state_dict_sha256: str | None = Field(
+        description="sha256 over the weights (every tensor's key, dtype and bytes); null only for a manifest "
+        "from before the field that was exported from a checkpoint file"
+    )
+    weights_file_sha256: str | None = Field(description="sha256 of the checkpoint file exported; null for a random init")
     temporal_mode: Literal["project", "warp"]
     num_frames: int = Field(description="T = k + 1 frames per plan")
     history_spacing_s: float

@@ -7,20 +7,36 @@ whole request succeeded, so a refused or failed request leaves no trace.
 History selection (``docs/api.md``, "History"): for a frame at time ``t`` slot ``j``
 (1 .. T-1) wants the cached frame nearest ``t - j * spacing`` within ``tolerance``;
 if there is none the current frame stands in (the released code does this at a
-scene start). Frames older than ``(T - 1) * spacing + tolerance`` before the newest
-frame can never be chosen again and are dropped, which bounds memory by time.
+scene start).
+
+Memory is bounded by settings, whatever timestamps a client sends (``docs/api.md``,
+"Bounds"):
+
+* by time: frames older than ``(T - 1) * spacing + tolerance`` before the newest
+  frame can never be chosen again and are dropped (exact);
+* by count: beyond ``max_frames`` cached frames, the frame whose removal leaves the
+  smallest hole in time is dropped (never the newest, never the oldest), which keeps
+  the remaining frames spread over the horizon. A history slot whose target falls
+  where frames were dropped says so (``thinned``);
+* by bytes, over all sessions: :class:`SessionStore` (``max_cached_bytes``).
+
+A committed frame is also remembered in a small replay window (timestamp, content
+digest, the result sent), so that a client whose reply was lost can re-send the same
+frame and get the same answer without changing anything.
 """
 
 from __future__ import annotations
 
 import asyncio
 import bisect
+import collections
 import contextlib
+import functools
 import hashlib
 import math
 import time
-from dataclasses import dataclass, field
-from typing import AsyncIterator, Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, AsyncIterator, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -30,7 +46,7 @@ from service.errors import Conflict, NotFound, Timeout, Unavailable
 
 @dataclass(frozen=True)
 class HistoryPolicy:
-    """How history frames are chosen and when history is dropped.
+    """How history frames are chosen, when history is dropped, how much of it is kept.
 
     Args:
         num_frames: T = k + 1 (manifest).
@@ -39,6 +55,8 @@ class HistoryPolicy:
         gap_s: a larger step between consecutive frames resets history.
         jump_m, max_speed_mps: a displacement larger than ``jump_m`` whose implied
             speed is above ``max_speed_mps`` is a pose jump and resets history.
+        max_frames: cached frames per session (count bound; >= 3).
+        replay_window: committed frames per session that a re-send is answered from.
     """
 
     num_frames: int
@@ -47,6 +65,12 @@ class HistoryPolicy:
     gap_s: float = 2.0
     jump_m: float = 10.0
     max_speed_mps: float = 70.0
+    max_frames: int = 48
+    replay_window: int = 8
+
+    def __post_init__(self) -> None:
+        assert self.max_frames >= 3, "max_frames must be >= 3 (the newest, the oldest and one to thin)"
+        assert self.replay_window >= 0, "replay_window must be >= 0"
 
     @property
     def horizon_s(self) -> float:
@@ -84,7 +108,10 @@ def check_order(timestamp: float, last: float | None, reset: bool, field: str) -
         return
     if timestamp == last:
         raise Conflict(
-            f"duplicate timestamp {timestamp!r}: the session already has a frame at this time", field, code="duplicate_timestamp"
+            f"duplicate timestamp {timestamp!r}: the session already has a different frame at this time "
+            "(a re-sent frame must carry the same content to be answered as a replay)",
+            field,
+            code="duplicate_timestamp",
         )
     if timestamp < last:
         raise Conflict(
@@ -104,21 +131,45 @@ class Admission:
     targets: list[float]
     history: list[CachedFrame | None]
     base: tuple[CachedFrame, ...]  # the entries the new frame is appended to (after any reset)
+    base_dropped: tuple[int, ...]  # their dropped-frame counts (History.dropped)
+    thinned: list[bool]  # per slot 1 .. T-1: frames near the target were dropped by the count bound
+
+
+@dataclass(frozen=True)
+class Replay:
+    """A committed frame as a re-send of it is recognised and answered."""
+
+    timestamp: float
+    digest: str  # content digest of the frame as sent (service.validation.frame_digest)
+    result: Any  # the service.schemas.FrameResult sent the first time
 
 
 @dataclass(frozen=True, eq=False)
 class History:
-    """A session's cached frames (oldest first) and counters. Immutable: updates return a new one."""
+    """A session's cached frames (oldest first) and counters. Immutable: updates return a new one.
+
+    ``dropped[i]`` counts the frames the count bound removed between ``entries[i - 1]``
+    and ``entries[i]`` (before ``entries[0]`` for ``i == 0``); ``evicted`` marks the
+    empty history of a session that the byte budget evicted, so its next frame says so.
+    """
 
     entries: tuple[CachedFrame, ...] = ()
     frames_seen: int = 0
     resets: int = 0
+    dropped: tuple[int, ...] = ()
+    replays: tuple[Replay, ...] = ()
+    evicted: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.dropped and self.entries:
+            object.__setattr__(self, "dropped", (0,) * len(self.entries))
+        assert len(self.dropped) == len(self.entries), "one dropped count per entry"
 
     @property
     def last_timestamp(self) -> float | None:
         return self.entries[-1].timestamp if self.entries else None
 
-    @property
+    @functools.cached_property
     def nbytes(self) -> int:
         return sum(e.nbytes for e in self.entries)
 
@@ -126,13 +177,20 @@ class History:
         """409 unless ``timestamp`` is newer than the newest frame (a client reset may restart time)."""
         check_order(timestamp, self.last_timestamp, reset, field)
 
+    def replay_of(self, timestamp: float, digest: str) -> Replay | None:
+        """The committed frame this one re-sends (same timestamp and content), if it is in the window."""
+        for r in reversed(self.replays):
+            if r.timestamp == timestamp and r.digest == digest:
+                return r
+        return None
+
     def admit(self, frame: FrameInput, reset: bool, policy: HistoryPolicy) -> Admission:
         """Decide reset and choose history for ``frame`` (order already checked)."""
         reason = None
         if reset:
             reason = "client_reset"
         elif self.frames_seen == 0:
-            reason = "session_start"
+            reason = "evicted" if self.evicted else "session_start"
         elif self.entries:
             last = self.entries[-1]
             dt = frame.timestamp - last.timestamp
@@ -141,27 +199,49 @@ class History:
                 reason = "gap"
             elif dist > policy.jump_m and dist > policy.max_speed_mps * dt:
                 reason = "pose_jump"
-        base = () if reason else self.entries
+        base, dropped = ((), ()) if reason else (self.entries, self.dropped)
         targets, history = select_history(base, frame.timestamp, policy)
-        return Admission(reason is not None, reason, targets, history, base)
+        times = [e.timestamp for e in base]
+        thinned = []
+        for target in targets:
+            i = bisect.bisect_left(times, target)
+            exact = i < len(times) and times[i] == target
+            thinned.append(not exact and i < len(dropped) and dropped[i] > 0)
+        return Admission(reason is not None, reason, targets, history, base, dropped, thinned)
 
     def with_frame(self, admission: Admission, cached: CachedFrame, policy: HistoryPolicy) -> "History":
-        """The next state: the new frame appended, frames no future plan can use dropped."""
+        """The next state: the new frame appended, frames no future plan can use dropped, the count bounded."""
         horizon = cached.timestamp - policy.horizon_s - 1e-9
-        kept = tuple(e for e in admission.base if e.timestamp >= horizon)
+        keep = [i for i, e in enumerate(admission.base) if e.timestamp >= horizon]
+        entries = [admission.base[i] for i in keep] + [cached]
+        dropped = [admission.base_dropped[i] for i in keep] + [0]
+        while len(entries) > policy.max_frames:
+            # the hole a removal leaves is t[i + 1] - t[i - 1]; the smallest one goes (ties: the older)
+            i = min(range(1, len(entries) - 1), key=lambda k: entries[k + 1].timestamp - entries[k - 1].timestamp)
+            dropped[i + 1] += dropped[i] + 1
+            del entries[i], dropped[i]
         return History(
-            entries=kept + (cached,),
+            entries=tuple(entries),
             frames_seen=self.frames_seen + 1,
             resets=self.resets + int(admission.reset),
+            dropped=tuple(dropped),
+            replays=() if admission.reset else self.replays,
         )
+
+    def with_replay(self, replay: Replay, policy: HistoryPolicy) -> "History":
+        """The same state with ``replay`` remembered (the window keeps the newest ``replay_window``)."""
+        window = (self.replays + (replay,))[-policy.replay_window :] if policy.replay_window else ()
+        return replace(self, replays=window)
 
     def digest(self) -> str:
         """sha256 over everything the state holds (tests compare it before and after)."""
-        h = hashlib.sha256(f"{self.frames_seen}:{self.resets}:{len(self.entries)}".encode())
+        h = hashlib.sha256(f"{self.frames_seen}:{self.resets}:{len(self.entries)}:{self.dropped}:{self.evicted}".encode())
         for e in self.entries:
             h.update(np.float64(e.timestamp).tobytes())
             for a in e.arrays():
                 h.update(b"-" if a is None else (str(a.dtype) + str(a.shape)).encode() + np.ascontiguousarray(a).tobytes())
+        for r in self.replays:
+            h.update(f"{r.timestamp!r}:{r.digest}".encode())
         return h.hexdigest()
 
 
@@ -175,6 +255,8 @@ class SessionState:
     history: History = field(default_factory=History)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     users: int = 0  # requests holding or waiting for the lock; a session in use is never evicted
+    version: int = 0  # the history store's version this history is (0: never committed)
+    dirty: bool = False  # committed here while the shared store was unreachable: not in it yet
 
     @property
     def nbytes(self) -> int:
@@ -182,28 +264,44 @@ class SessionState:
 
 
 class SessionStore:
-    """The live sessions of one app: TTL eviction, a cap, per-session locks.
+    """The live sessions of one app: TTL eviction, a session cap, a byte budget, per-session locks.
 
     Args:
         max_sessions: live sessions; a new one beyond this (after evicting expired
-            ones) gets 503.
+            ones) gets 503 ``too_many_sessions``.
         ttl_s: idle time after which a session is evicted.
+        max_cached_bytes: budget for the cached frames of all sessions (None: no budget).
+            A commit that would exceed it first evicts the least recently used idle
+            sessions (their next frame reports reset reason ``evicted``); when the
+            sessions holding the budget are all busy, the request gets 503
+            ``memory_budget`` and nothing changes.
+        retry_after_s: the Retry-After of this store's 503s.
         clock: monotonic seconds (injectable for tests).
-        on_evict: called with the reason (``ttl``) per evicted session.
+        on_evict: called with the reason (``ttl`` | ``budget``) per evicted session.
+        on_drop: called with the id of every session this store drops (evicted or deleted).
     """
 
     def __init__(
         self,
         max_sessions: int,
         ttl_s: float,
+        max_cached_bytes: int | None = None,
+        retry_after_s: int = 1,
         clock: Callable[[], float] = time.monotonic,
         on_evict: Callable[[str], None] | None = None,
+        on_drop: Callable[[str], None] | None = None,
     ):
         self.max_sessions = max_sessions
         self.ttl_s = ttl_s
+        self.max_cached_bytes = max_cached_bytes
+        self.retry_after_s = retry_after_s
         self.clock = clock
         self.on_evict = on_evict
+        self.on_drop = on_drop
         self._sessions: dict[str, SessionState] = {}
+        self._bytes = 0  # sum of the committed histories' nbytes
+        self._frame_bytes = 0  # the largest cached frame seen: what a new session needs first
+        self._evicted: collections.OrderedDict[str, float] = collections.OrderedDict()  # budget evictions -> time
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -214,9 +312,12 @@ class SessionStore:
     def ids(self) -> list[str]:
         return sorted(self._sessions)
 
+    def sessions(self) -> list[SessionState]:
+        return list(self._sessions.values())
+
     @property
     def cached_bytes(self) -> int:
-        return sum(s.nbytes for s in self._sessions.values())
+        return self._bytes
 
     def _expired(self, s: SessionState, now: float) -> bool:
         return now - s.last_used > self.ttl_s and s.users == 0
@@ -234,15 +335,54 @@ class SessionStore:
         expired = [sid for sid, s in self._sessions.items() if self._expired(s, now)]
         for sid in expired:
             self._evict(sid, "ttl")
+        while self._evicted and now - next(iter(self._evicted.values())) > self.ttl_s:
+            self._evicted.popitem(last=False)
         return len(expired)
 
     def _evict(self, session_id: str, reason: str) -> None:
-        self._sessions.pop(session_id, None)
+        s = self._sessions.pop(session_id, None)
+        if s is None:
+            return
+        self._bytes -= s.nbytes
+        if self.on_drop is not None:
+            self.on_drop(session_id)
+        if reason == "budget":
+            self._evicted[session_id] = self.clock()
+            self._evicted.move_to_end(session_id)
+            while len(self._evicted) > self.max_sessions:
+                self._evicted.popitem(last=False)
         if self.on_evict is not None:
             self.on_evict(reason)
 
     def expires_in(self, s: SessionState) -> float:
         return max(0.0, self.ttl_s - (self.clock() - s.last_used))
+
+    def _make_room(self, need: int, protect: set[str]) -> None:
+        """Evict idle sessions, least recently used first, until ``need`` more bytes fit the budget.
+
+        All or nothing: when the idle sessions cannot free enough, none is evicted and
+        the caller gets 503 ``memory_budget``.
+        """
+        budget = self.max_cached_bytes
+        if budget is None or self._bytes + need <= budget:
+            return
+        idle = sorted(
+            (s for sid, s in self._sessions.items() if s.users == 0 and sid not in protect), key=lambda s: s.last_used
+        )
+        over, victims = self._bytes + need - budget, []
+        for s in idle:
+            if over <= 0:
+                break
+            victims.append(s.session_id)
+            over -= s.nbytes
+        if over > 0:
+            raise Unavailable(
+                f"the cached-history budget ({budget} bytes) is held by sessions in use; retry later",
+                code="memory_budget",
+                retry_after_s=self.retry_after_s,
+            )
+        for sid in victims:
+            self._evict(sid, "budget")
 
     @contextlib.asynccontextmanager
     async def acquire(self, session_ids: Iterable[str], timeout_s: float) -> AsyncIterator[dict[str, SessionState]]:
@@ -260,10 +400,14 @@ class SessionStore:
                 raise Unavailable(
                     f"the session limit ({self.max_sessions}) is reached; retry later or DELETE idle sessions",
                     code="too_many_sessions",
+                    retry_after_s=self.retry_after_s,
                 )
+        if missing:
+            self._make_room(len(missing) * self._frame_bytes, protect=set(ids))
         now = self.clock()
         for sid in missing:
-            self._sessions[sid] = SessionState(sid, created=now, last_used=now)
+            evicted = self._evicted.pop(sid, None) is not None
+            self._sessions[sid] = SessionState(sid, created=now, last_used=now, history=History(evicted=evicted))
         sessions = {sid: self._sessions[sid] for sid in ids}
         for s in sessions.values():
             s.users += 1
@@ -275,11 +419,11 @@ class SessionStore:
                         await sessions[sid].lock.acquire()
                         held.append(sessions[sid])
             except TimeoutError:
-                raise Timeout(f"session busy for more than {timeout_s:g} s", code="session_busy") from None
+                raise Timeout(f"session busy until the request deadline ({timeout_s:.3g} s left)", code="session_busy") from None
             for sid, s in sessions.items():
                 current = self._sessions.get(sid)
-                if current is None:  # deleted or evicted while this request waited: start it afresh
-                    s.history = History()
+                if current is None:  # deleted while this request waited: start it afresh (it holds no bytes now)
+                    s.history, s.version, s.dirty = History(), 0, False
                     self._sessions[sid] = s
                 elif current is not s:
                     raise Timeout(f"session {sid!r} was replaced while this request waited; retry", code="session_busy")
@@ -292,7 +436,35 @@ class SessionStore:
                 s.users -= 1
                 s.last_used = now
                 if s.history.frames_seen == 0 and s.users == 0 and self._sessions.get(s.session_id) is s:
-                    del self._sessions[s.session_id]  # created for a request that failed
+                    del self._sessions[s.session_id]  # created for a request that failed (it holds no bytes)
+                    if s.history.evicted:
+                        self._evicted[s.session_id] = now  # still owed its ``evicted`` reason
+
+    def check_room(self, sessions: dict[str, SessionState], updates: dict[str, History]) -> None:
+        """503 ``memory_budget`` unless ``updates`` fit the budget (evicting idle sessions if need be)."""
+        delta = sum(h.nbytes - sessions[sid].history.nbytes for sid, h in updates.items())
+        if delta > 0:
+            self._make_room(delta, protect=set(sessions))
+
+    def commit(
+        self, sessions: dict[str, SessionState], updates: dict[str, History], versions: dict[str, int] | None = None
+    ) -> None:
+        """Swap in a request's new histories (once, after every frame succeeded), within the budget.
+
+        Raises 503 ``memory_budget`` (and changes nothing) when the new total does not fit
+        even after evicting every idle session that may go. ``versions``: the history
+        store's version of each new history.
+        """
+        self.check_room(sessions, updates)
+        for sid, history in updates.items():
+            self.replace(sessions[sid], history, (versions or {}).get(sid, sessions[sid].version + 1))
+            if history.entries:
+                self._frame_bytes = max(self._frame_bytes, history.entries[-1].nbytes)
+
+    def replace(self, s: SessionState, history: History, version: int) -> None:
+        """Set a session's history (a commit, or a newer one loaded from the history store)."""
+        self._bytes += history.nbytes - s.history.nbytes
+        s.history, s.version = history, version
 
     async def delete(self, session_id: str, timeout_s: float) -> int:
         """Remove a session (waiting for its in-flight request); returns the bytes freed."""
@@ -305,6 +477,9 @@ class SessionStore:
                 async with s.lock:
                     if self._sessions.get(session_id) is s:
                         del self._sessions[session_id]
+                        self._bytes -= s.nbytes
+                        if self.on_drop is not None:
+                            self.on_drop(session_id)
         except TimeoutError:
             raise Timeout(f"session busy for more than {timeout_s:g} s", code="session_busy") from None
         finally:
@@ -312,19 +487,13 @@ class SessionStore:
         return s.nbytes
 
 
-def apply_updates(sessions: dict[str, SessionState], updates: dict[str, History]) -> None:
-    """Commit a request's new histories (called once, after every frame succeeded)."""
-    for sid, history in updates.items():
-        sessions[sid].history = history
-
-
 __all__ = [
     "Admission",
     "History",
     "HistoryPolicy",
+    "Replay",
     "SessionState",
     "SessionStore",
-    "apply_updates",
     "check_order",
     "select_history",
 ]

@@ -7,6 +7,7 @@ Read from keyword arguments first, then from ``RESWORLD_*`` environment variable
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 from pydantic import Field, SecretStr, model_validator
@@ -31,6 +32,23 @@ class Settings(BaseSettings):
     allow_spinning: bool = Field(False, description="let idle onnxruntime threads spin-wait (faster only on otherwise idle, dedicated cores)")
     graph_optimization: str = Field("all", description="onnxruntime graph optimisation: disable|basic|extended|all")
     verify_hashes: bool = Field(True, description="refuse graphs whose sha256 differs from the manifest")
+    providers: list[str] = Field(
+        ["CPUExecutionProvider"],
+        description="onnxruntime execution providers in priority order, e.g. "
+        '["CUDAExecutionProvider", "CPUExecutionProvider"] (GPU ones need the serve-gpu extra)',
+    )
+    provider_options: dict[str, dict[str, str]] = Field(
+        default_factory=dict, description='per provider its options, e.g. {"CUDAExecutionProvider": {"device_id": "0"}}'
+    )
+    io_binding: bool = Field(
+        False, description="run the graphs through onnxruntime IO binding (OrtValues on the first provider's device)"
+    )
+    enable_cpu_mem_arena: bool = Field(
+        True, description="onnxruntime's CPU arena: faster small calls, but it keeps the largest call's peak (warm-up included)"
+    )
+    arena_extend_strategy: str = Field(
+        "next_power_of_two", description="CPU arena growth: next_power_of_two (onnxruntime's default) or same_as_requested"
+    )
     warmup: bool = Field(True, description="run a dummy batch before /readyz turns ready")
 
     # --- request limits
@@ -38,17 +56,49 @@ class Settings(BaseSettings):
     max_pixels: int = Field(16 * 1024 * 1024, gt=0, description="largest image (width x height) read from a header")
     max_frames_per_request: int = Field(32, gt=0, description="frames in one POST /v1/plan")
     decode_threads: int = Field(2, gt=0, description="threads that validate and decode request images")
-    request_timeout_s: float = Field(30.0, gt=0, description="longest wait for a session lock or a batch result")
+    request_timeout_s: float = Field(
+        30.0, gt=0, description="one deadline per request, from its arrival: body, decode, session lock and inference"
+    )
+    body_timeout_s: float = Field(
+        10.0, gt=0, description="a request body not fully received this long after arrival gets 408 and its connection is closed"
+    )
+    max_inflight_requests: int = Field(
+        64, gt=0, description="plan requests (HTTP and websocket messages) admitted at once; beyond: 503 before the body is read"
+    )
+    max_inflight_bytes: int = Field(
+        256 * 1024 * 1024, gt=0, description="bytes of plan bodies admitted at once; beyond: 503 before the body is read"
+    )
 
     # --- sessions
     session_ttl_s: float = Field(300.0, gt=0, description="idle time after which a session is evicted")
     max_sessions: int = Field(1024, gt=0, description="live sessions; a new one beyond this gets 503")
+    max_frames_per_session: int = Field(
+        48, ge=3, description="cached frames per session (24 Hz needs 29 within the 1.15 s horizon); beyond: thinned"
+    )
+    max_cached_bytes: int = Field(
+        2 * 1024**3,
+        gt=0,
+        description="budget for the cached frames of all sessions; beyond: idle sessions are evicted, else 503",
+    )
+    replay_window: int = Field(8, ge=0, description="committed frames per session that an identical re-send is answered from")
     sweep_interval_s: float = Field(5.0, gt=0, description="how often expired sessions are swept")
     history_gap_s: float = Field(2.0, gt=0, description="a larger time step resets the session's history")
     pose_jump_m: float = Field(10.0, gt=0, description="displacement above which a pose jump may reset history")
     max_speed_mps: float = Field(70.0, gt=0, description="implied speed above which a displacement is a jump")
     history_tolerance_s: float | None = Field(
         None, gt=0, description="override the manifest's history_tolerance_s (how far a history frame may sit from its target time)"
+    )
+
+    # --- the history store (docs/deploy.md)
+    store_url: str | None = Field(
+        None,
+        description="where session history lives: unset for this process's memory, or redis://host:port/db (Redis or Valkey) "
+        "shared by replicas",
+    )
+    store_timeout_s: float = Field(0.5, gt=0, description="per store command; a slower store counts as down")
+    store_retry_max_s: float = Field(10.0, gt=0, description="longest backoff between tries while the store is down")
+    replica_id: str | None = Field(
+        None, description="this replica's name in the X-Replica-Id reply header (default hostname:port)"
     )
 
     # --- dynamic batching
@@ -59,14 +109,39 @@ class Settings(BaseSettings):
     max_queue_size: int = Field(64, gt=0, description="frames waiting for the engine; beyond this: 503")
     retry_after_s: int = Field(1, ge=0, description="Retry-After header on 503")
 
+    # --- watching (WS /v1/sessions/{id}/watch, the viewer page)
+    max_watchers: int = Field(16, ge=0, description="watch connections at once, all sessions; beyond: refused (close code 1013)")
+    watch_queue_frames: int = Field(
+        4, gt=0, description="frames a watcher may fall behind; beyond, its oldest are dropped (the session never waits)"
+    )
+
     # --- access
     api_key: SecretStr | None = Field(None, description="when set, /v1/* and /plan need `Authorization: Bearer <key>`")
     log_level: str = Field("info", description="log level of the service logger and uvicorn")
+
+    @property
+    def replica_name(self) -> str:
+        """``replica_id``, or hostname:port."""
+        return self.replica_id or f"{socket.gethostname()}:{self.port}"
 
     @model_validator(mode="after")
     def _check(self) -> "Settings":
         if self.graph_optimization not in ("disable", "basic", "extended", "all"):
             raise ValueError("graph_optimization must be one of disable, basic, extended, all")
+        if self.arena_extend_strategy not in ("next_power_of_two", "same_as_requested"):
+            raise ValueError("arena_extend_strategy must be one of next_power_of_two, same_as_requested")
+        if not self.providers:
+            raise ValueError("providers: at least one execution provider is needed")
+        stray = [p for p in self.provider_options if p not in self.providers]
+        if stray:
+            raise ValueError(f"provider_options: {stray} are not in providers {self.providers}")
         if self.max_queue_size < self.max_batch_size:
+            # a queue shorter than a batch could never fill one: refused rather than silently wasteful
             raise ValueError("max_queue_size must be >= max_batch_size")
+        if self.store_url is not None and self.store_url != "local":
+            scheme = self.store_url.split("://", 1)[0].lower()
+            if scheme not in ("redis", "rediss", "valkey", "valkeys"):
+                raise ValueError(f"store_url must be redis://host:port/db (Redis or Valkey), got {self.store_url!r}")
+        if self.max_inflight_bytes < self.max_body_bytes:
+            raise ValueError("max_inflight_bytes must be >= max_body_bytes (else a largest body could never be admitted)")
         return self

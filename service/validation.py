@@ -7,14 +7,15 @@ typed :class:`service.errors.ServiceError` naming the field, e.g.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
-from resworld.geometry import can_bus_row, check_rigid
+from resworld.geometry import can_bus_row, check_rigid, pose_from_record
 from service.decode import decode_image, raw_pixels
 from service.engine import FrameInput
 from service.errors import InvalidInput, field_path
@@ -25,6 +26,7 @@ FIELD_CODES = {
     "command": "unknown_command",
     "session_id": "bad_session_id",
     "ego_to_global": "bad_pose",
+    "can_bus_pose": "bad_pose",
     "cam_to_ego": "bad_pose",
     "intrinsics": "bad_intrinsics",
     "image": "bad_image",
@@ -61,36 +63,84 @@ def join(prefix: str, name: str) -> str:
 
 
 @dataclass(frozen=True)
+class PhysicalRanges:
+    """The physically plausible range of every number a frame carries (``docs/api.md``, "Ranges").
+
+    Finite is not enough: a focal length of 1e300 is finite and turns every plan into
+    NaN. Each bound is generous for any real rig and vehicle; a value outside gets 422
+    naming the field.
+
+    Args:
+        max_abs_timestamp_s: |timestamp|, seconds (1e10 s is the year 2286 in Unix time).
+        max_focal_px: fx and fy, pixels of the original image (> 0).
+        max_abs_principal_px: |cx| and |cy|, pixels.
+        max_abs_camera_offset_m: |x|, |y|, |z| of a camera in the ego frame (cam_to_ego), metres.
+        max_abs_position_m: |x|, |y|, |z| of the ego in the global frame (ego_to_global), metres.
+        max_abs_post_rot: |entry| of the image-augmentation matrix (a resize scale is ~0.1 .. 10).
+        max_abs_post_tran_px: |entry| of the image-augmentation translation, pixels.
+        max_abs_acceleration_mps2: |a| per axis of ego_status[0:3], m/s^2 (10 g).
+        max_abs_rotation_rate_rps: |omega| per axis of ego_status[3:6], rad/s.
+        max_abs_speed_mps: |v| per axis of ego_status[6:9], m/s (360 km/h).
+    """
+
+    max_abs_timestamp_s: float = 1e10
+    max_focal_px: float = 1e5
+    max_abs_principal_px: float = 1e5
+    max_abs_camera_offset_m: float = 100.0
+    max_abs_position_m: float = 1e7
+    max_abs_post_rot: float = 1e3
+    max_abs_post_tran_px: float = 1e5
+    max_abs_acceleration_mps2: float = 100.0
+    max_abs_rotation_rate_rps: float = 10.0
+    max_abs_speed_mps: float = 100.0
+
+
+def check_range(values: np.ndarray, limit: float, what: str, field: str, code: str) -> None:
+    """422 ``code`` on ``field`` unless every |value| <= ``limit``."""
+    worst = float(np.max(np.abs(values))) if values.size else 0.0
+    if not worst <= limit:
+        raise InvalidInput(f"{what} must be within +-{limit:g}, got {worst:g}", field, code=code)
+
+
+@dataclass(frozen=True)
 class InputSpec:
     """What a frame must look like for this model."""
 
     cameras: tuple[str, ...]
     image_hw: tuple[int, int]
     max_pixels: int
+    ranges: PhysicalRanges = PhysicalRanges()
+    can_bus_rotation: str = "quaternion"  # CAN-bus [3:7] convention of the model (manifest config)
 
 
-def check_intrinsics(k: np.ndarray, field: str) -> None:
-    """A pinhole [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with positive focal lengths."""
+def check_intrinsics(k: np.ndarray, field: str, ranges: PhysicalRanges = PhysicalRanges()) -> None:
+    """A pinhole [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with plausible focal lengths and principal point."""
     if k.shape != (3, 3) or not np.all(np.isfinite(k)):
         raise InvalidInput("intrinsics must be a finite 3x3 matrix", field, code="bad_intrinsics")
     if k[0, 0] <= 0 or k[1, 1] <= 0:
         raise InvalidInput(f"focal lengths must be positive, got fx={k[0, 0]:g}, fy={k[1, 1]:g}", field, code="bad_intrinsics")
+    check_range(k[[0, 1], [0, 1]], ranges.max_focal_px, "focal lengths fx, fy (pixels)", field, "bad_intrinsics")
+    check_range(k[[0, 1], [2, 2]], ranges.max_abs_principal_px, "principal point cx, cy (pixels)", field, "bad_intrinsics")
     zeros = [k[0, 1], k[1, 0], k[2, 0], k[2, 1]]
     if any(abs(z) > 1e-6 for z in zeros) or abs(k[2, 2] - 1.0) > 1e-6:
         raise InvalidInput("intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]", field, code="bad_intrinsics")
 
 
 def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.ndarray, ...]:
+    ranges = spec.ranges
     k = np.asarray(cam.intrinsics, dtype=np.float64)
-    check_intrinsics(k, join(field, "intrinsics"))
+    check_intrinsics(k, join(field, "intrinsics"), ranges)
     c2e = np.asarray(cam.cam_to_ego, dtype=np.float64)
+    check_range(c2e[:3, 3], ranges.max_abs_camera_offset_m, "camera position (metres)", join(field, "cam_to_ego"), "bad_pose")
     problem = check_rigid(c2e)
     if problem:
         raise InvalidInput(f"cam_to_ego {problem}", join(field, "cam_to_ego"), code="bad_pose")
     post_rot = np.eye(3) if cam.post_rot is None else np.asarray(cam.post_rot, dtype=np.float64)
+    check_range(post_rot, ranges.max_abs_post_rot, "post_rot entries", join(field, "post_rot"), "bad_augmentation")
     if abs(np.linalg.det(post_rot)) < 1e-9:
         raise InvalidInput("post_rot must be invertible", join(field, "post_rot"), code="bad_augmentation")
     post_tran = np.zeros(3) if cam.post_tran is None else np.asarray(cam.post_tran, dtype=np.float64)
+    check_range(post_tran, ranges.max_abs_post_tran_px, "post_tran entries (pixels)", join(field, "post_tran"), "bad_augmentation")
     if cam.image is not None:
         pixels = decode_image(cam.image, spec.image_hw, spec.max_pixels, join(field, "image"))
     else:
@@ -101,7 +151,18 @@ def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.nd
 
 def check_frame(frame: FrameBase, spec: InputSpec, field: str) -> np.ndarray:
     """The frame-level checks (pose, camera names); returns the pose as float64 (4, 4)."""
+    ranges = spec.ranges
+    check_range(np.array([frame.timestamp]), ranges.max_abs_timestamp_s, "timestamp (seconds)", join(field, "timestamp"), "bad_timestamp")
     pose = np.asarray(frame.ego_to_global, dtype=np.float64)
+    check_range(pose[:3, 3], ranges.max_abs_position_m, "ego position (metres)", join(field, "ego_to_global"), "bad_pose")
+    if frame.ego_status is not None:
+        status = np.asarray(frame.ego_status, dtype=np.float64)
+        for part, limit, what in (
+            (status[0:3], ranges.max_abs_acceleration_mps2, "acceleration ego_status[0:3] (m/s^2)"),
+            (status[3:6], ranges.max_abs_rotation_rate_rps, "rotation rate ego_status[3:6] (rad/s)"),
+            (status[6:9], ranges.max_abs_speed_mps, "velocity ego_status[6:9] (m/s)"),
+        ):
+            check_range(part, limit, what, join(field, "ego_status"), "bad_ego_status")
     problem = check_rigid(pose)
     if problem:
         raise InvalidInput(f"ego_to_global {problem}", join(field, "ego_to_global"), code="bad_pose")
@@ -122,13 +183,56 @@ def check_frame(frame: FrameBase, spec: InputSpec, field: str) -> np.ndarray:
     return pose
 
 
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """One validated, decoded frame with its decode time and its content digest."""
+
+    frame: FrameInput
+    decode_ms: float
+    digest: str  # frame_digest: recognises a re-sent frame
+
+
+# FrameBase fields that are not part of a frame's content (how it is addressed or answered)
+NOT_CONTENT = frozenset({"session_id", "all_modes"})
+
+
+def frame_digest(frame: FrameBase) -> str:
+    """A digest of everything a frame carries as sent (images as their bytes): equal for a re-send.
+
+    Walks the model's fields, so a field added to the schema is covered without a change here.
+    """
+    h = hashlib.blake2b(digest_size=20)
+
+    def feed(value: object) -> None:
+        if isinstance(value, BaseModel):
+            for name in type(value).model_fields:
+                if name not in NOT_CONTENT:
+                    h.update(f"<{name}>".encode())
+                    feed(getattr(value, name))
+        elif isinstance(value, dict):
+            for key in sorted(value):
+                h.update(f"[{key}]".encode())
+                feed(value[key])
+        elif isinstance(value, (bytes, bytearray)):
+            h.update(len(value).to_bytes(8, "little"))
+            h.update(value)
+        elif isinstance(value, list) and value and all(isinstance(v, (int, float, list)) and not isinstance(v, bool) for v in value):
+            h.update(repr(np.shape(value)).encode())
+            h.update(np.asarray(value, dtype=np.float64).tobytes())
+        else:
+            h.update(repr(value).encode())
+
+    feed(frame)
+    return h.hexdigest()
+
+
 def prepare_frame(
     frame: FrameBase,
     spec: InputSpec,
     field: str,
     map_cameras: Callable[[Callable[[str], tuple], Iterable[str]], Iterable[tuple]] = map,
-) -> tuple[FrameInput, float]:
-    """Validate and decode one frame; returns it and its decode time in ms.
+) -> Prepared:
+    """Validate and decode one frame; returns it, its decode time in ms and its digest.
 
     ``map_cameras`` maps the per-camera work over the model's camera names, in
     order (the service passes its decode pool's ``map`` to decode the cameras in
@@ -143,6 +247,10 @@ def prepare_frame(
     per_cam = list(map_cameras(camera, spec.cameras))
     images, intrinsics, cam_to_ego, post_rot, post_tran = (np.stack(parts) for parts in zip(*per_cam))
     status = None if frame.ego_status is None else np.asarray(frame.ego_status, dtype=np.float64)
+    can_pose, logged = pose, None
+    if frame.can_bus_pose is not None:
+        logged = np.asarray(frame.can_bus_pose.rotation, dtype=np.float64)
+        can_pose = pose_from_record(frame.can_bus_pose.translation, logged)
     out = FrameInput(
         timestamp=float(frame.timestamp),
         command=frame.command_index,
@@ -152,6 +260,6 @@ def prepare_frame(
         post_rot=post_rot,
         post_tran=post_tran,
         ego_to_global=pose,
-        can_bus_row=can_bus_row(pose, status),
+        can_bus_row=can_bus_row(can_pose, status, spec.can_bus_rotation, logged),
     )
-    return out, (time.perf_counter() - start) * 1e3
+    return Prepared(out, (time.perf_counter() - start) * 1e3, frame_digest(frame))

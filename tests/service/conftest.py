@@ -243,8 +243,9 @@ def client_factory():
 
     opened = []
 
-    def make(model_dir: Path, ready: bool = True, **overrides: Any):
-        client = TestClient(create_app(make_settings(model_dir, **overrides)))
+    def make(model_dir: Path, ready: bool = True, clock: Any = None, **overrides: Any):
+        settings = make_settings(model_dir, **overrides)
+        client = TestClient(create_app(settings) if clock is None else create_app(settings, clock=clock))
         client.__enter__()
         opened.append(client)
         if ready:
@@ -254,6 +255,16 @@ def client_factory():
     yield make
     for client in reversed(opened):
         client.__exit__(None, None, None)
+
+
+class FakeClock:
+    """Monotonic seconds that move only when a test says so."""
+
+    def __init__(self, now: float = 1000.0):
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
 
 
 def metric(client, name: str, **labels: str) -> float | None:

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.engine import Engine
 from tests.conftest import pose
-from tests.service.conftest import drive, frame_json, make_settings, metric, png_bytes, twelve_hz, wait_ready
+from tests.service.conftest import FakeClock, drive, frame_json, make_settings, metric, png_bytes, twelve_hz, wait_ready
 
 # --------------------------------------------------------------------------- bad input leaves no trace
 
@@ -77,11 +77,33 @@ def case_bodies(frame: dict, other: dict, cameras: list[str]) -> dict[str, tuple
     raw_short = frame_msgpack_from(frame)
     later = f()
     later["timestamp"] = frame["timestamp"] + 0.5
+    mp = frame_msgpack_from(frame, short=False)
+    mp_bin_time = {**copy.deepcopy(mp), "timestamp": b"\x00" * 8}
+    mp_str_image = copy.deepcopy(mp)
+    mp_str_image["cameras"]["CAM_FRONT"]["image"] = b64(mp["cameras"]["CAM_FRONT"]["image"])
+    huge_png = bytearray(png_bytes(np.zeros((96, 256, 3), np.uint8)))
+    huge_png[16:24] = (50_000).to_bytes(4, "big") + (50_000).to_bytes(4, "big")  # the header claims 2.5e9 pixels
     return {
         "bad_json": ((b'{"frames": [', "application/json"), 400, "bad_json", None),
         "bad_msgpack": ((b"\xc1\xc1", "application/msgpack"), 400, "bad_msgpack", None),
         "not_an_object": ((b"[1, 2]", "application/json"), 422, "invalid_field", None),
         "media_type": ((b"a,b", "text/csv"), 415, "unsupported_media_type", "content-type"),
+        "text_plain": ((json.dumps(wrap(f())).encode(), "text/plain"), 415, "unsupported_media_type", "content-type"),
+        "no_content_type": ((json.dumps(wrap(f())).encode(), None), 415, "unsupported_media_type", "content-type"),
+        "timestamp_as_string": (wrap(set_path(f(), ["timestamp"], "3.0")), 422, "bad_timestamp", "frames[0].timestamp"),
+        "timestamp_as_bool": (wrap(set_path(f(), ["timestamp"], True)), 422, "bad_timestamp", "frames[0].timestamp"),
+        "reset_as_string": (wrap(set_path(f(), ["reset"], "yes")), 422, "invalid_field", "frames[0].reset"),
+        "msgpack_timestamp_as_bin": ((msgpack.packb(wrap(mp_bin_time)), "application/msgpack"), 422, "bad_timestamp", "frames[0].timestamp"),
+        "msgpack_image_as_str": ((msgpack.packb(wrap(mp_str_image)), "application/x-msgpack"), 422, "bad_image", "frames[0].cameras.CAM_FRONT.image"),
+        "png_header_too_many_pixels": (wrap(set_path(f(), CAM + ["image"], b64(bytes(huge_png)))), 413, "too_many_pixels", "frames[0].cameras.CAM_FRONT.image"),
+        "ten_thousand_frames": (wrap(*[{}] * 10_000), 413, "too_many_frames", "frames"),
+        "huge_focal": (wrap(set_path(f(), CAM + ["intrinsics", 0, 0], 1e300)), 422, "bad_intrinsics", "frames[0].cameras.CAM_FRONT.intrinsics"),
+        "huge_principal_point": (wrap(set_path(f(), CAM + ["intrinsics", 0, 2], 1e300)), 422, "bad_intrinsics", "frames[0].cameras.CAM_FRONT.intrinsics"),
+        "huge_post_rot": (wrap(set_path(f(), CAM + ["post_rot", 0, 0], 1e300)), 422, "bad_augmentation", "frames[0].cameras.CAM_FRONT.post_rot"),
+        "huge_post_tran": (wrap(set_path(f(), CAM + ["post_tran", 0], 1e300)), 422, "bad_augmentation", "frames[0].cameras.CAM_FRONT.post_tran"),
+        "huge_camera_offset": (wrap(set_path(f(), CAM + ["cam_to_ego", 0, 3], 1e300)), 422, "bad_pose", "frames[0].cameras.CAM_FRONT.cam_to_ego"),
+        "huge_ego_status": (wrap(set_path(f(), ["ego_status"], [1e300] * 9)), 422, "bad_ego_status", "frames[0].ego_status"),
+        "dot_session_id": (wrap(set_path(f(), ["session_id"], "..")), 422, "bad_session_id", "frames[0].session_id"),
         "missing_camera": (wrap(set_path(f(), ["cameras", cameras[-1]], delete=True)), 422, "missing_camera", f"frames[0].cameras.{cameras[-1]}"),
         "extra_camera": (wrap(set_path(f(), ["cameras", "CAM_ROOF"], frame["cameras"]["CAM_FRONT"])), 422, "unknown_camera", "frames[0].cameras.CAM_ROOF"),
         "wrong_image_size": (wrap(set_path(f(), CAM + ["image"], odd_png)), 422, "wrong_image_size", "frames[0].cameras.CAM_FRONT.image"),
@@ -113,11 +135,13 @@ def case_bodies(frame: dict, other: dict, cameras: list[str]) -> dict[str, tuple
     }
 
 
-def frame_msgpack_from(frame: dict) -> dict:
-    """The frame for msgpack with CAM_FRONT as raw pixels one byte short."""
+def frame_msgpack_from(frame: dict, short: bool = True) -> dict:
+    """The frame for msgpack (images as bin); with ``short``, CAM_FRONT as raw pixels one byte short."""
     out = copy.deepcopy(frame)
     for cam in out["cameras"].values():
         cam["image"] = base64.b64decode(cam["image"])
+    if not short:
+        return out
     cam = out["cameras"]["CAM_FRONT"]
     del cam["image"]
     cam["pixels"] = {"shape": [96, 256, 3], "data": bytes(96 * 256 * 3 - 1)}
@@ -131,6 +155,10 @@ CASES = [
     "command_out_of_range", "bad_session_id", "unknown_field", "missing_timestamp", "ego_status_length",
     "raw_pixels_short", "oversized_body", "too_many_frames", "second_frame_bad", "other_session_bad", "out_of_order",
     "duplicate_timestamp", "duplicate_in_request", "order_with_new_session",
+    "text_plain", "no_content_type", "timestamp_as_string", "timestamp_as_bool", "reset_as_string",
+    "msgpack_timestamp_as_bin", "msgpack_image_as_str", "png_header_too_many_pixels", "ten_thousand_frames",
+    "huge_focal", "huge_principal_point", "huge_post_rot", "huge_post_tran", "huge_camera_offset", "huge_ego_status",
+    "dot_session_id",
 ]  # fmt: skip
 
 
@@ -146,7 +174,7 @@ def test_bad_input_gets_4xx_and_changes_nothing(strict, warp_model, case):
     body, status, code, field = case_bodies(good(strict, warp_model), other, warp_model.cameras)[case]
     before = state(client)
     if isinstance(body, tuple):
-        r = client.post("/v1/plan", content=body[0], headers={"Content-Type": body[1]})
+        r = client.post("/v1/plan", content=body[0], headers={"Content-Type": body[1]} if body[1] else {})
     else:
         r = client.post("/v1/plan", json=body)
     assert r.status_code == status, r.text
@@ -177,6 +205,31 @@ def test_path_errors(strict):
     assert (r.status_code, r.json()["error"]["code"]) == (405, "method_not_allowed")
     r = client.get("/v1/sessions/s", params={"digest": "maybe"})
     assert (r.status_code, r.json()["error"]["field"]) == (422, "digest")
+    for dots in ("%2E", "%2E%2E"):  # "." and ".." are path segments, never session ids
+        r = client.get(f"/v1/sessions/{dots}")
+        assert (r.status_code, r.json()["error"]["code"]) == (422, "bad_session_id"), r.text
+
+
+def test_allow_lists_every_method_of_a_path(strict):
+    client, _ = strict
+    r = client.options("/v1/sessions/s")
+    assert r.status_code == 204 and r.headers["allow"] == "DELETE, GET, OPTIONS"  # OPTIONS last
+    r = client.post("/v1/sessions/s")
+    assert r.status_code == 405 and r.headers["allow"] == "DELETE, GET"
+    assert r.json()["error"]["code"] == "method_not_allowed"
+    assert client.options("/v1/plan").headers["allow"] == "POST, OPTIONS"
+
+
+def test_openapi_path_parameter_carries_the_session_pattern(strict):
+    from service.schemas import SESSION_ID_PATTERN
+
+    client, _ = strict
+    spec = client.get("/openapi.json").json()
+    for method in ("get", "delete"):
+        (param,) = [p for p in spec["paths"]["/v1/sessions/{session_id}"][method]["parameters"] if p["name"] == "session_id"]
+        assert param["schema"]["pattern"] == SESSION_ID_PATTERN and param["schema"]["maxLength"] == 128
+    assert spec["components"]["schemas"]["PlanRequest"]["properties"]["frames"]["maxItems"] == LIMITS["max_frames_per_request"]
+    assert "application/x-msgpack" in spec["paths"]["/v1/plan"]["post"]["requestBody"]["content"]
 
 
 def test_failures_are_counted_by_reason(strict):
@@ -218,13 +271,15 @@ def test_plan_alias_reply_and_timing(warp_model, client_factory):
     assert res["model"] == {"name": "resworld-tiny", "version": warp_model.manifest.model_version, "hash": warp_model.manifest.model_hash}
     assert res["history"] == {
         "frames": [
-            {"slot": 0, "target_timestamp": 0.0, "timestamp": 0.0, "stand_in": False},
-            {"slot": 1, "target_timestamp": -0.5, "timestamp": 0.0, "stand_in": True},
-            {"slot": 2, "target_timestamp": -1.0, "timestamp": 0.0, "stand_in": True},
+            {"slot": 0, "target_timestamp": 0.0, "timestamp": 0.0, "stand_in": False, "thinned": False},
+            {"slot": 1, "target_timestamp": -0.5, "timestamp": 0.0, "stand_in": True, "thinned": False},
+            {"slot": 2, "target_timestamp": -1.0, "timestamp": 0.0, "stand_in": True, "thinned": False},
         ],
         "reset": True,
         "reset_reason": "session_start",
         "history_length": 1,
+        "source": "none",
+        "store": "local",
     }
     timing = res["timing"]
     assert set(timing) == {"decode_ms", "queue_ms", "image_ms", "bev_ms", "head_ms", "total_ms", "batch_size"}
@@ -236,8 +291,13 @@ def test_ordering_reset_gap_jump(warp_model, client_factory):
     frames = drive(warp_model.cfg, [0.0, 0.5, 5.0, 5.5], seed=4)
     post = lambda f, **kw: client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="o", **kw)]})  # noqa: E731
     assert post(frames[0]).status_code == 200
-    assert post(frames[1]).json()["results"][0]["history"]["reset"] is False
-    assert post(frames[1]).status_code == 409
+    first = post(frames[1]).json()["results"][0]
+    assert first["history"]["reset"] is False
+    resent = post(frames[1])  # the same frame again (a lost reply): answered as a replay
+    assert resent.status_code == 200 and resent.json()["results"][0] == {**first, "replay": True}
+    other = copy.deepcopy(frames[1])
+    other.command = (other.command + 1) % 3  # other content at the committed timestamp: refused
+    assert post(other).status_code == 409
     # a client reset restarts the clock: an earlier time is fine
     res = post(frames[0], reset=True).json()["results"][0]
     assert res["history"]["reset_reason"] == "client_reset" and res["history"]["history_length"] == 1
@@ -249,7 +309,7 @@ def test_ordering_reset_gap_jump(warp_model, client_factory):
     res = post(jumped).json()["results"][0]
     assert res["history"]["reset_reason"] == "pose_jump"
     info = client.get("/v1/sessions/o").json()
-    assert info["frames_seen"] == 6 and info["resets"] == 4 and info["history_length"] == 1
+    assert info["frames_seen"] == 6 and info["resets"] == 4 and info["history_length"] == 1  # the replay counts nothing
     assert metric(client, "resworld_history_resets_total", reason="pose_jump") == 1
 
 
@@ -278,24 +338,26 @@ def test_delete_session(warp_model, client_factory):
 
 
 def test_ttl_eviction(warp_model, client_factory):
-    client = client_factory(warp_model.model_dir, max_batch_size=2, session_ttl_s=0.3, sweep_interval_s=0.05)
+    clock = FakeClock()
+    client = client_factory(warp_model.model_dir, max_batch_size=2, session_ttl_s=300, clock=clock)
     f = drive(warp_model.cfg, [0.0], seed=6)[0]
     assert client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="ttl")]}).status_code == 200
-    assert client.get("/v1/sessions/ttl").status_code == 200
-    time.sleep(0.6)
+    clock.now += 299
+    assert client.get("/v1/sessions/ttl").json()["expires_in_s"] == pytest.approx(1.0)
+    clock.now += 2
     assert client.get("/v1/sessions/ttl").status_code == 404
     assert metric(client, "resworld_session_evictions_total", reason="ttl") == 1
     assert metric(client, "resworld_active_sessions") == 0
 
 
 def test_session_cap(warp_model, client_factory):
-    client = client_factory(warp_model.model_dir, max_batch_size=2, max_sessions=2)
+    client = client_factory(warp_model.model_dir, max_batch_size=2, max_sessions=2, retry_after_s=7)
     f = drive(warp_model.cfg, [0.0], seed=6)[0]
     post = lambda sid: client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id=sid)]})  # noqa: E731
     assert post("a").status_code == 200 and post("b").status_code == 200
     r = post("c")
     assert (r.status_code, r.json()["error"]["code"]) == (503, "too_many_sessions")
-    assert r.headers["retry-after"]
+    assert r.headers["retry-after"] == "7"
     assert client.get("/v1/sessions/c").status_code == 404
     client.delete("/v1/sessions/a")
     assert post("c").status_code == 200
@@ -334,8 +396,19 @@ def test_two_sessions_share_a_batch_and_answer_as_alone(any_model, client_factor
             np.testing.assert_allclose(res["prior_waypoints"], together[i][col]["prior_waypoints"], atol=1e-5)
 
 
-def test_concurrent_requests_are_batched(warp_model, client_factory):
-    client = client_factory(warp_model.model_dir, max_batch_size=4, max_queue_delay_ms=300.0)
+def test_concurrent_requests_are_batched(warp_model, client_factory, monkeypatch):
+    """While the engine is busy, later requests queue and then run as one batch (no timing window)."""
+    client = client_factory(warp_model.model_dir, max_batch_size=4, max_queue_delay_ms=0.0)
+    engine = client.app.state.service.engine
+    original, busy, release = engine.run_batch, threading.Event(), threading.Event()
+
+    def held_first(jobs):
+        if not busy.is_set():
+            busy.set()
+            assert release.wait(30), "the test never released the engine"
+        return original(jobs)
+
+    monkeypatch.setattr(engine, "run_batch", held_first)
     frames = drive(warp_model.cfg, [0.0, 0.5, 1.0], seed=10)
     bodies = [{"frames": [frame_json(f, warp_model.cameras, session_id=f"c{i}")]} for i, f in enumerate(frames)]
     results: list = [None] * 3
@@ -344,12 +417,18 @@ def test_concurrent_requests_are_batched(warp_model, client_factory):
         results[i] = client.post("/v1/plan", json=bodies[i])
 
     threads = [threading.Thread(target=post, args=(i,)) for i in range(3)]
-    for t in threads:
+    threads[0].start()
+    assert busy.wait(30)
+    for t in threads[1:]:
         t.start()
+    deadline = time.monotonic() + 30
+    while engine.queue_depth < 2 and time.monotonic() < deadline:  # both queued behind the held batch
+        time.sleep(0.005)
+    release.set()
     for t in threads:
         t.join()
     sizes = [r.json()["results"][0]["timing"]["batch_size"] for r in results]
-    assert max(sizes) >= 2, sizes
+    assert sizes == [1, 2, 2], sizes
     assert "resworld_batch_size_bucket" in client.get("/metrics").text
 
 
@@ -429,3 +508,85 @@ def test_runtime_settings_reach_every_onnxruntime_session(warp_model, client_fac
         so = session.get_session_options()
         assert so.intra_op_num_threads == 1
         assert so.get_session_config_entry("session.intra_op.allow_spinning") == ("1" if allow_spinning else "0")
+
+
+# --------------------------------------------------------------------------- bounds and finiteness
+
+
+@pytest.mark.parametrize("output", ["final_trajectory", "cached features"])
+def test_non_finite_output_is_an_error_and_commits_nothing(warp_model, client_factory, monkeypatch, output):
+    """The range checks make this unreachable with real inputs; the fake reaches the state they guard."""
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    frames = drive(warp_model.cfg, [0.0, 0.5, 1.0], seed=14)
+    post = lambda f: client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="nf")]})  # noqa: E731
+    assert post(frames[0]).status_code == 200
+    before = client.get("/v1/sessions/nf?digest=true").json()["digest"]
+    engine = client.app.state.service.engine
+    original = engine.run_batch
+
+    def poisoned(jobs):
+        outs = original(jobs)
+        for out in outs:
+            if output == "final_trajectory":
+                out.final_trajectory[0, 0, 0] = np.nan
+            else:
+                out.cached.features.flat[0] = np.inf
+        return outs
+
+    monkeypatch.setattr(engine, "run_batch", poisoned)
+    r = post(frames[1])
+    assert (r.status_code, r.json()["error"]["code"], r.json()["error"]["field"]) == (422, "non_finite_output", "frames[0]")
+    assert output in r.json()["error"]["message"]
+    assert client.get("/v1/sessions/nf?digest=true").json()["digest"] == before
+    monkeypatch.setattr(engine, "run_batch", original)
+    for f in frames[1:]:  # the next valid frames plan normally: nothing non-finite entered the history
+        res = post(f).json()["results"][0]
+        assert np.isfinite(res["final_waypoints"]).all() and np.isfinite(res["prior_waypoints"]).all()
+
+
+def test_byte_budget_evicts_idle_sessions_and_says_so(warp_model, client_factory):
+    clock = FakeClock()
+    bev = 64 * 32 * 32 * 4
+    client = client_factory(warp_model.model_dir, max_batch_size=2, max_cached_bytes=2 * bev + 4096, clock=clock)
+    frames = drive(warp_model.cfg, [0.0, 0.5], seed=15)
+    post = lambda f, sid: client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id=sid)]})  # noqa: E731
+    assert post(frames[0], "old").status_code == 200
+    clock.now += 1
+    assert post(frames[0], "new").status_code == 200
+    clock.now += 1
+    assert post(frames[1], "new").status_code == 200  # a third frame does not fit: "old" is idle and least recent
+    assert client.get("/v1/sessions/old").status_code == 404
+    assert metric(client, "resworld_session_evictions_total", reason="budget") == 1
+    assert metric(client, "resworld_cached_bytes") <= metric(client, "resworld_cached_bytes_budget") == 2 * bev + 4096
+    res = post(frames[1], "old").json()["results"][0]
+    assert res["history"]["reset_reason"] == "evicted" and all(s["stand_in"] for s in res["history"]["frames"][1:])
+
+
+def test_frame_cap_thins_history_and_says_so(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2, max_frames_per_session=4)
+    times = [round(0.05 * i, 6) for i in range(11)] + [1.03]  # 20 Hz, then t=1.03 wants t=0.53 and t=0.03
+    frames = drive(warp_model.cfg, times, seed=16)
+    for f in frames[:-1]:
+        assert client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="cap")]}).status_code == 200
+    assert client.get("/v1/sessions/cap").json()["history_length"] == 4
+    res = client.post("/v1/plan", json={"frames": [frame_json(frames[-1], warp_model.cameras, session_id="cap")]}).json()
+    slots = res["results"][0]["history"]["frames"]
+    assert slots[1]["timestamp"] == 0.5 and not slots[1]["thinned"]  # past the newest cached frame: nothing dropped
+    assert slots[2]["timestamp"] == 0.0 and slots[2]["thinned"] is True  # 0.05 was nearer, and the cap dropped it
+
+
+def test_replay_survives_the_request_encoding(warp_model, client_factory):
+    """A frame re-sent as msgpack after a JSON first send is still the same content."""
+    from tests.service.conftest import frame_msgpack
+
+    client = client_factory(warp_model.model_dir, max_batch_size=2)
+    f = drive(warp_model.cfg, [0.0], seed=17)[0]
+    first = client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, session_id="rp")], "all_modes": True})
+    body = msgpack.packb({"frames": [frame_msgpack(f, warp_model.cameras, session_id="rp")]})
+    again = client.post("/v1/plan", content=body, headers={"Content-Type": "application/msgpack", "Accept": "application/json"})
+    assert again.status_code == 200, again.text
+    one, two = first.json()["results"][0], again.json()["results"][0]
+    assert two["replay"] is True and one["replay"] is False
+    assert two["final_waypoints"] == one["final_waypoints"] and two["timing"] == one["timing"]
+    assert two["modes"] is None and one["modes"] is not None  # all_modes belongs to the request, not the frame
+    assert metric(client, "resworld_replays_total") == 1 and metric(client, "resworld_frames_total") == 1

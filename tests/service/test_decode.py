@@ -36,10 +36,31 @@ def test_png_is_lossless(image):
     np.testing.assert_array_equal(out, image)
 
 
-@pytest.mark.parametrize("mode", ["L", "RGBA", "P"])
-def test_png_modes_become_rgb(image, mode):
-    out = decode_image(png(image, mode), HW, 10**6, FIELD)
-    assert out.shape == (*HW, 3)
+@pytest.mark.parametrize("mode,name", [("L", "grayscale"), ("RGBA", "RGBA"), ("P", "palette"), ("LA", "grayscale + alpha")])
+def test_png_that_is_not_rgb_is_refused_not_converted(image, mode, name):
+    with pytest.raises(InvalidInput) as info:
+        decode_image(png(image, mode), HW, 10**6, FIELD)
+    assert (info.value.code, info.value.field) == ("bad_image", FIELD)
+    assert name in info.value.message and "8-bit RGB" in info.value.message
+
+
+def test_grayscale_jpeg_is_refused(image):
+    gray = simplejpeg.encode_jpeg(np.ascontiguousarray(image[..., :1]), colorspace="GRAY")
+    with pytest.raises(InvalidInput) as info:
+        decode_image(gray, HW, 10**6, FIELD)
+    assert info.value.code == "bad_image" and "Gray" in info.value.message
+
+
+def test_png_header_claiming_huge_size_is_413_before_pillow(image):
+    data = bytearray(png(image))
+    data[16:20] = (100_000).to_bytes(4, "big")  # IHDR width: 100000 x 24 pixels claimed
+    with pytest.raises(PayloadTooLarge) as info:
+        decode_image(bytes(data), HW, 10**6, FIELD)
+    assert (info.value.code, info.value.status, info.value.field) == ("too_many_pixels", 413, FIELD)
+    data[16:20] = (60_000).to_bytes(4, "big")
+    data[20:24] = (60_000).to_bytes(4, "big")  # 3.6e9 pixels: past Pillow's own decompression-bomb check
+    with pytest.raises(PayloadTooLarge):
+        decode_image(bytes(data), HW, 10**8, FIELD)
 
 
 def test_jpeg(image):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import httpx
 import pytest
@@ -18,13 +17,16 @@ def test_imports_neither_torch_nor_a_web_framework():
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=60, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
 
 
+@pytest.mark.timeout(120)
 def test_a_server_that_cannot_start_raises_with_its_log(tmp_path):
-    """A model dir without a manifest: the CLI exits at once; the error quotes what it said."""
-    started = time.monotonic()
+    """A model dir without a manifest: the CLI exits at once; the error quotes what it said.
+
+    The readiness timeout is an hour: only noticing the exit (not waiting it out) ends this
+    test inside its two-minute limit, and the error says it exited rather than timed out.
+    """
     with pytest.raises(RuntimeError, match="manifest.json") as caught:
-        with ServerProcess(tmp_path, SERVER_SETTINGS, ready_timeout_s=60):
+        with ServerProcess(tmp_path, SERVER_SETTINGS, ready_timeout_s=3600):
             pytest.fail("a server without a model turned ready")
-    assert time.monotonic() - started < 30, "the early exit waited for the readiness timeout"
     assert "exited with 2" in str(caught.value)
 
 

@@ -11,8 +11,6 @@ import tomllib
 import urllib.request
 from pathlib import Path
 
-import pytest
-
 from service.process import free_port
 from tests.service.conftest import ROOT
 
@@ -26,7 +24,6 @@ def test_serve_extra_and_runtime_image_have_no_torch():
     assert "USER resworld" in runtime and "HEALTHCHECK" in runtime and "COPY --from=export" in runtime
 
 
-@pytest.mark.slow
 def test_fresh_serve_venv_starts_and_answers(tmp_path, warp_model):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)

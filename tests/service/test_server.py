@@ -34,7 +34,11 @@ def test_websocket_stream_equals_offline(server, any_model, references):
             if i == 3:  # a few bad messages: each gets its error, the stream goes on unchanged
                 ws.send("{not json")
                 assert json.loads(ws.recv(timeout=30))["error"]["code"] == "bad_json"
-                ws.send(json.dumps(frame_json(ref.frames[i], cams)))
+                ws.send(json.dumps(frame_json(ref.frames[i], cams, all_modes=True)))  # a re-send: the same reply
+                assert json.loads(ws.recv(timeout=30)) == {**result, "replay": True}
+                changed = frame_json(ref.frames[i], cams)
+                changed["command"] = (changed["command"] + 1) % 3
+                ws.send(json.dumps(changed))  # other content at a committed time
                 assert json.loads(ws.recv(timeout=30))["error"]["code"] == "duplicate_timestamp"
                 ws.send(json.dumps(frame_json(ref.frames[i + 1], cams, session_id="someone-else")))
                 assert json.loads(ws.recv(timeout=30))["error"] == {

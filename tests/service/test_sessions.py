@@ -10,7 +10,7 @@ import pytest
 from resworld.geometry import can_bus_row
 from service.engine import CachedFrame, FrameInput
 from service.errors import Conflict, NotFound, Unavailable
-from service.sessions import History, HistoryPolicy, SessionStore, check_order, select_history
+from service.sessions import History, HistoryPolicy, Replay, SessionStore, check_order, select_history
 from tests.conftest import pose
 
 POLICY = HistoryPolicy(num_frames=3, spacing_s=0.5, tolerance_s=0.15, gap_s=2.0, jump_m=10.0, max_speed_mps=70.0)
@@ -144,9 +144,9 @@ class Clock:
 def commit(store: SessionStore, sid: str, t: float = 0.0) -> None:
     async def go():
         async with store.acquire([sid], 1.0) as sessions:
-            s = sessions[sid]
-            adm = s.history.admit(frame_at(t), False, POLICY)
-            s.history = s.history.with_frame(adm, cached(t), POLICY)
+            h = sessions[sid].history
+            adm = h.admit(frame_at(t), False, POLICY)
+            store.commit(sessions, {sid: h.with_frame(adm, cached(t), POLICY)})
 
     asyncio.run(go())
 
@@ -216,3 +216,91 @@ def test_delete():
     assert freed > 0 and "a" not in store
     with pytest.raises(NotFound):
         asyncio.run(store.delete("a", 1.0))
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+def test_frame_cap_holds_whatever_the_timestamps():
+    """1500 frames 0.5 ms apart: the time bound alone would keep all of them."""
+    policy = HistoryPolicy(num_frames=3, spacing_s=0.5, tolerance_s=0.15, max_frames=48)
+    h = History()
+    for i in range(1500):
+        t = i * 0.0005
+        h = h.with_frame(h.admit(frame_at(t), False, policy), cached(t), policy)
+    assert len(h.entries) == 48 and h.nbytes == 48 * cached(0.0).nbytes
+    times = np.array([e.timestamp for e in h.entries])
+    assert times[-1] == pytest.approx(1499 * 0.0005) and times[0] == 0.0  # newest and oldest kept
+    gaps = np.diff(times)
+    assert gaps.max() < 4 * gaps.mean()  # spread over the span, not bunched at one end
+    assert sum(h.dropped) == 1500 - 48
+    adm = h.admit(frame_at(1.0), False, policy)  # wants t=0.5: between kept frames where some were dropped
+    assert adm.thinned == [True, False]  # t=0.0 is kept exactly, so slot 2 is not thinned
+
+
+def test_cap_does_not_change_a_24hz_history():
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(1 / 24 - 0.01, 1 / 24 + 0.01, 200)).tolist()
+    bounded = HistoryPolicy(num_frames=3, spacing_s=0.5, tolerance_s=0.15, max_frames=48)
+    unbounded = HistoryPolicy(num_frames=3, spacing_s=0.5, tolerance_s=0.15, max_frames=10**6)
+    a = b = History()
+    for t in times:
+        adm_a, adm_b = a.admit(frame_at(t), False, bounded), b.admit(frame_at(t), False, unbounded)
+        assert [c and c.timestamp for c in adm_a.history] == [c and c.timestamp for c in adm_b.history]
+        assert not any(adm_a.thinned)
+        a, b = a.with_frame(adm_a, cached(t), bounded), b.with_frame(adm_b, cached(t), unbounded)
+    assert len(a.entries) == len(b.entries) < 48
+
+
+def test_replay_window_is_bounded_and_cleared_by_a_reset():
+    policy = HistoryPolicy(num_frames=3, spacing_s=0.5, tolerance_s=0.15, replay_window=2)
+    h = History()
+    for i, t in enumerate([0.0, 0.5, 1.0]):
+        h = h.with_frame(h.admit(frame_at(t), False, policy), cached(t), policy)
+        h = h.with_replay(Replay(t, f"d{i}", f"result {i}"), policy)
+    assert h.replay_of(0.0, "d0") is None  # fell out of the window
+    assert h.replay_of(1.0, "d2").result == "result 2"
+    assert h.replay_of(1.0, "other") is None  # same time, other content: not a replay
+    h = h.with_frame(h.admit(frame_at(5.0), True, policy), cached(5.0), policy)
+    assert h.replays == ()
+
+
+def test_budget_evicts_the_least_recently_used_idle_session():
+    clock, evicted = Clock(), []
+    frame_bytes = cached(0.0).nbytes
+    store = SessionStore(10, ttl_s=600, max_cached_bytes=3 * frame_bytes, clock=clock, on_evict=evicted.append)
+    for sid in ("a", "b", "c"):
+        commit(store, sid)
+        clock.now += 1
+    commit(store, "a", 0.5)  # a is now the most recently used; b the least
+    assert "b" not in store and evicted == ["budget"]
+    assert store.cached_bytes == 3 * frame_bytes == store.max_cached_bytes  # a: 2 frames, c: 1
+
+    async def next_frame_of_b():
+        async with store.acquire(["b"], 1.0) as sessions:
+            return sessions["b"].history.admit(frame_at(9.0), False, POLICY).reset_reason
+
+    assert asyncio.run(next_frame_of_b()) == "evicted"
+
+
+def test_budget_held_by_busy_sessions_refuses_and_changes_nothing():
+    frame_bytes = cached(0.0).nbytes
+    store = SessionStore(10, ttl_s=600, max_cached_bytes=2 * frame_bytes)
+    commit(store, "a")
+
+    async def go():
+        async with store.acquire(["a", "b"], 1.0) as sessions:
+            before = {sid: sessions[sid].history for sid in sessions}
+            updates = {}
+            for sid, t in (("a", 0.5), ("b", 0.0)):
+                h = sessions[sid].history
+                updates[sid] = h.with_frame(h.admit(frame_at(t), False, POLICY), cached(t), POLICY)
+            with pytest.raises(Unavailable) as info:
+                store.commit(sessions, updates)  # 3 frames > the budget of 2, and both sessions are in use
+            assert (info.value.code, info.value.status) == ("memory_budget", 503)
+            assert "Retry-After" in info.value.headers
+            assert all(sessions[sid].history is before[sid] for sid in sessions)
+            assert store.cached_bytes == frame_bytes
+
+    asyncio.run(go())
+    assert "b" not in store and len(store.get("a").history.entries) == 1

@@ -13,7 +13,7 @@ from PIL import Image
 from resworld.geometry import can_bus_row
 from service.errors import InvalidInput, PayloadTooLarge
 from service.schemas import PlanFrame
-from service.validation import InputSpec, check_intrinsics, prepare_frame
+from service.validation import InputSpec, PhysicalRanges, check_intrinsics, frame_digest, prepare_frame
 
 CAMS = ("CAM_A", "CAM_B")
 HW = (8, 12)
@@ -46,7 +46,8 @@ def prepare(f: dict):
 def test_good_frame_in_manifest_order():
     f = frame()
     f["cameras"] = dict(reversed(list(f["cameras"].items())))  # order in the request does not matter
-    out, ms = prepare(f)
+    prepared = prepare(f)
+    out, ms = prepared.frame, prepared.decode_ms
     assert out.images.shape == (2, *HW, 3) and ms >= 0
     assert out.images[0, 0, 0, 0] == 0 and out.images[1, 0, 0, 0] == 1  # CAM_A first, as the manifest says
     np.testing.assert_array_equal(out.post_rot, np.repeat(np.eye(3)[None], 2, 0))
@@ -99,7 +100,7 @@ def test_too_many_pixels():
 
 def test_raw_pixels():
     data = np.arange(HW[0] * HW[1] * 3, dtype=np.uint8).tobytes()
-    out, _ = prepare(cam_change("CAM_A", image=None, pixels={"shape": [*HW, 3], "data": base64.b64encode(data).decode()}))
+    out = prepare(cam_change("CAM_A", image=None, pixels={"shape": [*HW, 3], "data": base64.b64encode(data).decode()})).frame
     assert out.images[0].tobytes() == data
 
 
@@ -107,3 +108,60 @@ def test_intrinsics_helper():
     check_intrinsics(np.array(K), "k")
     with pytest.raises(InvalidInput):
         check_intrinsics(np.full((3, 3), np.nan), "k")
+
+
+HUGE = 1e300  # finite, so the schema's finiteness check lets it through
+
+
+def translated(x: float) -> list:
+    p = np.eye(4)
+    p[0, 3] = x
+    return p.tolist()
+
+
+@pytest.mark.parametrize(
+    "f,code,field",
+    [
+        (cam_change("CAM_A", intrinsics=[[HUGE, 0, 6], [0, 10, 4], [0, 0, 1]]), "bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics"),
+        (cam_change("CAM_A", intrinsics=[[10, 0, HUGE], [0, 10, 4], [0, 0, 1]]), "bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics"),
+        (cam_change("CAM_B", post_rot=(np.eye(3) * HUGE).tolist()), "bad_augmentation", "frames[0].cameras.CAM_B.post_rot"),
+        (cam_change("CAM_B", post_tran=[HUGE, 0.0, 0.0]), "bad_augmentation", "frames[0].cameras.CAM_B.post_tran"),
+        (cam_change("CAM_A", cam_to_ego=translated(HUGE)), "bad_pose", "frames[0].cameras.CAM_A.cam_to_ego"),
+        (cam_change("CAM_A", cam_to_ego=translated(150.0)), "bad_pose", "frames[0].cameras.CAM_A.cam_to_ego"),
+        (frame(ego_to_global=translated(HUGE)), "bad_pose", "frames[0].ego_to_global"),
+        (frame(ego_status=[HUGE] * 9), "bad_ego_status", "frames[0].ego_status"),
+        (frame(ego_status=[0.0] * 6 + [120.0, 0.0, 0.0]), "bad_ego_status", "frames[0].ego_status"),
+        (frame(ego_status=[0.0] * 3 + [0.0, 0.0, 20.0] + [0.0] * 3), "bad_ego_status", "frames[0].ego_status"),
+        (frame(timestamp=HUGE), "bad_timestamp", "frames[0].timestamp"),
+    ],
+)
+def test_finite_but_implausible_numbers_are_refused(f, code, field):
+    with pytest.raises(InvalidInput) as info:
+        prepare(f)
+    assert (info.value.code, info.value.field, info.value.status) == (code, field, 422)
+    assert "within" in info.value.message
+
+
+def test_ranges_are_configurable_and_inclusive():
+    f = cam_change("CAM_A", cam_to_ego=translated(150.0))
+    spec = InputSpec(CAMS, HW, 10_000, ranges=PhysicalRanges(max_abs_camera_offset_m=150.0))
+    prepare_frame(PlanFrame.model_validate_json(json.dumps(f)), spec, "frames[0]")  # exactly at the bound: fine
+
+
+def test_digest_is_the_content_of_the_frame():
+    def digest(f: dict) -> str:
+        return frame_digest(PlanFrame.model_validate_json(json.dumps(f)))
+
+    base = digest(frame())
+    assert digest(frame()) == base == prepare(frame()).digest
+    assert digest({**frame(), "session_id": "other"}) == base  # addressing is not content
+    changed = [
+        frame(timestamp=0.5),
+        frame(command=1),
+        frame(reset=True),
+        frame(ego_status=[0.0] * 9),
+        cam_change("CAM_B", image=png(value=9)),
+        cam_change("CAM_A", intrinsics=[[11.0, 0.0, 6.0], [0.0, 10.0, 4.0], [0.0, 0.0, 1.0]]),
+        cam_change("CAM_A", post_tran=[0.0, 0.0, 0.0]),  # explicit zero differs from absent
+    ]
+    assert len({digest(f) for f in changed} | {base}) == len(changed) + 1

@@ -1,0 +1,411 @@
+"""The session router of a fleet: an nginx config that hashes each session onto one replica.
+
+``nginx_conf(RouterConfig(...))`` returns the text of a self-contained ``nginx.conf``:
+every path nginx writes (pid, logs, request-body and proxy temp files) lies inside
+the config's ``prefix`` directory, nginx stays in the foreground (``daemon off``), and
+nothing of the system's ``/etc/nginx`` is read. :class:`Nginx` runs one such router
+as a child process (``nginx -p PREFIX -c PREFIX/nginx.conf``).
+
+Routing follows nginx's own consistent hashing (``hash $key consistent``, a ketama
+ring): the key is data each request already carries, in this order
+
+1. the session id path segment of ``/v1/sessions/{id}`` and ``/v1/sessions/{id}/...``
+   (what the service itself acts on, so it wins over a header that disagrees);
+2. the ``X-Session-Id`` header (what clients add to ``POST /v1/plan``: nginx does not
+   read bodies);
+3. the ``session_id`` query parameter (browsers cannot set websocket headers), taken
+   as sent: the ring hashes ``a%3Ab`` and ``a:b`` apart, so clients send ids unescaped
+   (every character a session id may hold is legal in a query);
+4. otherwise nginx's per-request ``$request_id``: a request that concerns no one
+   session (``/v1/model``, ``/healthz``, a multi-session batch) goes to any replica.
+
+A replica that refuses connections, times out or answers 502/503 is skipped and the
+request goes on to the next replica on the ring; ``POST`` is retried too
+(``non_idempotent``) because the service treats a re-sent frame as an idempotent
+replay. Request bodies are buffered by nginx (what makes the retry possible) up to
+the service's ``max_body_bytes``. When no replica answers, the router replies with
+the service's error envelope (503 + Retry-After), not an nginx HTML page.
+
+Only the standard library and `service.process` (standard library and httpx) are imported here: no torch.
+"""
+
+from __future__ import annotations
+
+import grp
+import hashlib
+import json
+import math
+import os
+import pwd
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NoReturn
+
+from service.process import stop_process
+
+UPSTREAM = "resworld_replicas"
+_ADDRESS = re.compile(r"(?P<host>[A-Za-z0-9.-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
+# Debian keeps nginx and redis-server in /usr/sbin and /usr/bin; /usr/sbin is not on every user's PATH
+_SYSTEM_DIRS = ("/usr/sbin", "/usr/local/sbin", "/usr/bin", "/usr/local/bin")
+
+
+class MissingProgram(RuntimeError):
+    """A system program the fleet needs (nginx, redis-server) is not installed."""
+
+
+class RouterError(RuntimeError):
+    """nginx rejected the config, or did not start, reload or stop as asked."""
+
+
+def find_program(name: str, package: str) -> str:
+    """The absolute path of ``name`` (PATH first, then the Debian system directories).
+
+    Raises:
+        MissingProgram: naming the ``apt-get`` line that installs it.
+    """
+    found = shutil.which(name) or shutil.which(name, path=os.pathsep.join(_SYSTEM_DIRS))
+    if found is None:
+        raise MissingProgram(f"{name} not found on PATH or in {', '.join(_SYSTEM_DIRS)}; install it with: apt-get update && apt-get install -y {package}")
+    return found
+
+
+def worker_user() -> tuple[str, str] | None:
+    """The ``user`` nginx workers switch to: ``nobody`` and its group when running as root, else None.
+
+    Only a root master can switch users (nginx warns about the directive otherwise),
+    and Debian's ``nobody`` belongs to ``nogroup``, which nginx would not guess.
+    """
+    if os.geteuid() != 0:
+        return None
+    nobody = pwd.getpwnam("nobody")
+    return nobody.pw_name, grp.getgrgid(nobody.pw_gid).gr_name
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """Everything the generated ``nginx.conf`` depends on.
+
+    Args:
+        replicas: upstream addresses ``host:port``, in ring order (the ring itself
+            depends only on the set).
+        port: the port the router listens on.
+        prefix: directory that holds the config, pid file, logs and temp files.
+        host: the address the router binds.
+        max_body_bytes: largest request body; the service's ``max_body_bytes``.
+        connect_timeout_s: how long a connection to one replica may take before the next is tried.
+        read_timeout_s: longest wait for an HTTP reply (the service's ``request_timeout_s``
+            bounds its own waits, so this only catches a hung replica).
+        stream_timeout_s: idle time after which a websocket through the router is closed.
+        retry_timeout_s: how long one request may spend going from replica to replica.
+        max_fails: failed attempts within ``fail_timeout_s`` after which a replica is left
+            out of the ring for ``fail_timeout_s`` (whole seconds: nginx takes no less).
+        fail_timeout_s: see ``max_fails``.
+        retry_after_s: Retry-After of the router's own 503 (no replica answered).
+        worker_processes: nginx worker processes.
+        worker_connections: connections per worker (clients and replicas together).
+        keepalive: idle connections to the replicas each worker keeps open.
+        user: user and group the workers run as (``worker_user()``); None leaves it out.
+    """
+
+    replicas: tuple[str, ...]
+    port: int
+    prefix: Path
+    host: str = "127.0.0.1"
+    max_body_bytes: int = 64 * 1024 * 1024
+    connect_timeout_s: float = 2.0
+    read_timeout_s: float = 60.0
+    stream_timeout_s: float = 3600.0
+    retry_timeout_s: float = 30.0
+    max_fails: int = 1
+    fail_timeout_s: float = 5.0
+    retry_after_s: int = 1
+    worker_processes: int = 1
+    worker_connections: int = 1024
+    keepalive: int = 32
+    user: tuple[str, str] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.replicas:
+            raise ValueError("replicas: at least one upstream address is needed")
+        for address in self.replicas:
+            match = _ADDRESS.match(address)
+            if match is None or not 0 < int(match["port"]) < 65536:
+                raise ValueError(f"replicas: {address!r} is not host:port")
+        if len(set(self.replicas)) != len(self.replicas):
+            raise ValueError(f"replicas: duplicate addresses in {list(self.replicas)}")
+        if not 0 < self.port < 65536:
+            raise ValueError(f"port: {self.port} is not a TCP port")
+        for name in ("max_body_bytes", "max_fails", "worker_processes", "worker_connections", "keepalive"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("connect_timeout_s", "read_timeout_s", "stream_timeout_s", "retry_timeout_s", "fail_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not Path(self.prefix).is_absolute():
+            raise ValueError(f"prefix must be an absolute path, got {self.prefix}")
+
+    @property
+    def conf_path(self) -> Path:
+        return Path(self.prefix) / "nginx.conf"
+
+    @property
+    def pid_path(self) -> Path:
+        return Path(self.prefix) / "nginx.pid"
+
+    @property
+    def error_log(self) -> Path:
+        return Path(self.prefix) / "logs" / "error.log"
+
+    @property
+    def access_log(self) -> Path:
+        return Path(self.prefix) / "logs" / "access.log"
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}"
+
+
+def _ms(seconds: float) -> str:
+    return f"{max(1, round(seconds * 1000))}ms"
+
+
+def _no_replica_body() -> str:
+    """The service's error envelope (service/errors.py) for "no replica answered"."""
+    envelope = {"error": {"code": "no_replica", "message": "no replica of the service answered; retry later", "field": None}}
+    return json.dumps(envelope)
+
+
+def _too_large_body(max_body_bytes: int) -> str:
+    envelope = {"error": {"code": "payload_too_large", "message": f"body over the limit of {max_body_bytes} bytes", "field": None}}
+    return json.dumps(envelope)
+
+
+def nginx_conf(config: RouterConfig) -> str:
+    """The ``nginx.conf`` text of a router in front of ``config.replicas`` (see the module docstring)."""
+    prefix = Path(config.prefix)
+    temp = prefix / "temp"
+    servers = "\n".join(
+        f"        server {address} max_fails={config.max_fails} fail_timeout={max(1, math.ceil(config.fail_timeout_s))}s;" for address in config.replicas
+    )
+    user = f"user {config.user[0]} {config.user[1]};\n" if config.user else ""
+    listen = f"[{config.host}]:{config.port}" if ":" in config.host else f"{config.host}:{config.port}"
+    ring = hashlib.sha256("\n".join(sorted(config.replicas)).encode()).hexdigest()[:16]
+    # every proxy_set_header sits at server level: a location that set one would inherit none
+    return f"""\
+# ResWorld session router, generated by service/router.py (`resworld fleet`); regenerate rather than edit.
+# ring {ring}: {len(config.replicas)} replicas
+{user}daemon off;
+master_process on;
+worker_processes {config.worker_processes};
+pid {config.pid_path};
+error_log {config.error_log} warn;
+
+events {{
+    worker_connections {config.worker_connections};
+}}
+
+http {{
+    server_tokens off;
+    default_type application/octet-stream;
+    client_body_temp_path {temp / "client_body"};
+    proxy_temp_path {temp / "proxy"};
+    fastcgi_temp_path {temp / "fastcgi"};
+    uwsgi_temp_path {temp / "uwsgi"};
+    scgi_temp_path {temp / "scgi"};
+
+    log_format resworld '$remote_addr [$time_iso8601] "$request" $status $body_bytes_sent '
+                        'rt=$request_time key=$resworld_session_key upstream=$upstream_addr '
+                        'upstream_status=$upstream_status request_id=$resworld_request_id';
+    access_log {config.access_log} resworld;
+
+    # --- the routing key: path segment, else X-Session-Id, else ?session_id=, else any replica
+    map $uri $resworld_path_session {{
+        "~^/v1/sessions/([^/]+)" $1;
+        default "";
+    }}
+    map $arg_session_id $resworld_query_or_any {{
+        "" $request_id;
+        default $arg_session_id;
+    }}
+    map $http_x_session_id $resworld_header_or_query {{
+        "" $resworld_query_or_any;
+        default $http_x_session_id;
+    }}
+    map $resworld_path_session $resworld_session_key {{
+        "" $resworld_header_or_query;
+        default $resworld_path_session;
+    }}
+
+    # one request id from the router to the replica's log lines
+    map $http_x_request_id $resworld_request_id {{
+        "" $request_id;
+        default $http_x_request_id;
+    }}
+    # websocket upgrade; an empty Connection header keeps plain requests on the upstream keepalive pool
+    map $http_upgrade $resworld_connection {{
+        "" "";
+        default upgrade;
+    }}
+
+    upstream {UPSTREAM} {{
+        hash $resworld_session_key consistent;
+{servers}
+        keepalive {config.keepalive};
+    }}
+
+    server {{
+        listen {listen};
+        client_max_body_size {config.max_body_bytes};
+        client_body_buffer_size 1m;
+
+        proxy_http_version 1.1;
+        proxy_set_header Host $http_host;
+        proxy_set_header Upgrade $http_upgrade;
+        proxy_set_header Connection $resworld_connection;
+        proxy_set_header X-Request-ID $resworld_request_id;
+        proxy_set_header X-Forwarded-For $proxy_add_x_forwarded_for;
+        proxy_set_header X-Forwarded-Proto $scheme;
+        proxy_request_buffering on;
+        proxy_connect_timeout {_ms(config.connect_timeout_s)};
+        proxy_send_timeout {_ms(config.read_timeout_s)};
+        proxy_read_timeout {_ms(config.read_timeout_s)};
+        proxy_next_upstream error timeout http_502 http_503 non_idempotent;
+        proxy_next_upstream_tries {len(config.replicas)};
+        proxy_next_upstream_timeout {_ms(config.retry_timeout_s)};
+
+        error_page 502 504 =503 @no_replica;
+        error_page 413 @too_large;
+
+        # a session's websockets (/v1/sessions/{{id}}/stream and any later ones): long idle reads
+        location ~ ^/v1/sessions/[^/]+/[^/]+$ {{
+            proxy_pass http://{UPSTREAM};
+            proxy_send_timeout {_ms(config.stream_timeout_s)};
+            proxy_read_timeout {_ms(config.stream_timeout_s)};
+        }}
+
+        location / {{
+            proxy_pass http://{UPSTREAM};
+        }}
+
+        location @no_replica {{
+            default_type application/json;
+            add_header Retry-After {config.retry_after_s} always;
+            return 503 '{_no_replica_body()}';
+        }}
+
+        location @too_large {{
+            default_type application/json;
+            return 413 '{_too_large_body(config.max_body_bytes)}';
+        }}
+    }}
+}}
+"""
+
+
+class Nginx:
+    """One router process: ``with Nginx(config) as router: router.url``.
+
+    Entering writes the config, checks it (``nginx -t``), starts nginx in the
+    foreground and returns once the listen port accepts connections; leaving stops
+    it (TERM, then KILL). ``reload(replicas)`` swaps the ring of a running router.
+
+    Args:
+        config: the router to run; its ``prefix`` directory is created if missing.
+        binary: the nginx executable (default: :func:`find_program`).
+        ready_timeout_s: how long start-up may take.
+        stop_timeout_s: how long nginx may take to exit after TERM before it is killed.
+    """
+
+    def __init__(self, config: RouterConfig, binary: str | None = None, *, ready_timeout_s: float = 30.0, stop_timeout_s: float = 10.0):
+        self.config = config
+        self.binary = binary or find_program("nginx", "nginx")
+        self.ready_timeout_s = ready_timeout_s
+        self.stop_timeout_s = stop_timeout_s
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return self.config.url
+
+    @property
+    def pid(self) -> int:
+        assert self.process is not None, "router not started"
+        return self.process.pid
+
+    def _args(self, *extra: str) -> list[str]:
+        c = self.config
+        return [self.binary, "-p", f"{c.prefix}/", "-c", str(c.conf_path), "-e", str(c.error_log), *extra]
+
+    def write(self, config: RouterConfig | None = None) -> Path:
+        """Write ``config`` (default: this router's) to the prefix and check it with ``nginx -t``."""
+        config = config or self.config
+        prefix = Path(config.prefix)
+        for sub in ("logs", "temp"):
+            (prefix / sub).mkdir(parents=True, exist_ok=True)
+        if config.user is not None:
+            # workers (nobody) must reach the temp dirs nginx creates and chowns for them
+            for path in (prefix, prefix / "temp"):
+                path.chmod(path.stat().st_mode | 0o111)
+        config.conf_path.write_text(nginx_conf(config))
+        check = subprocess.run(self._args("-t", "-q"), capture_output=True, text=True, timeout=30)
+        if check.returncode != 0:
+            raise RouterError(f"nginx rejected {config.conf_path}: {(check.stderr or check.stdout).strip()}")
+        return config.conf_path
+
+    def __enter__(self) -> Nginx:
+        self.write()
+        # stderr to a file: nothing reads a pipe while nginx runs, and a full pipe would block it
+        self._stderr_file = open(self.config.error_log.with_name("stderr.log"), "wb")
+        self.process = subprocess.Popen(self._args(), stdout=subprocess.DEVNULL, stderr=self._stderr_file)
+        deadline = time.monotonic() + self.ready_timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                self._fail(f"nginx exited with {self.process.returncode}: {self._stderr()}")
+            try:
+                with socket.create_connection((self.config.host, self.config.port), timeout=1.0):
+                    return self
+            except OSError:
+                time.sleep(0.05)
+        self._fail(f"nginx not listening on {self.url} after {self.ready_timeout_s:g} s: {self.error_log_tail()}")
+
+    def reload(self, replicas: tuple[str, ...]) -> None:
+        """Replace the ring by ``replicas`` (``nginx -t`` first, then SIGHUP to the master).
+
+        nginx starts workers with the new ring and lets the old ones finish what they
+        hold (open websockets stay on their replicas).
+        """
+        assert self.process is not None and self.process.poll() is None, "router not running"
+        config = RouterConfig(**{**self.config.__dict__, "replicas": tuple(replicas)})
+        self.write(config)
+        self.config = config
+        os.kill(self.process.pid, signal.SIGHUP)
+
+    def alive(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    def error_log_tail(self, chars: int = 2000) -> str:
+        try:
+            return self.config.error_log.read_text(errors="replace")[-chars:]
+        except FileNotFoundError:
+            return ""
+
+    def _stderr(self) -> str:
+        stderr = self.config.error_log.with_name("stderr.log").read_text(errors="replace")
+        return (stderr + self.error_log_tail()).strip()
+
+    def __exit__(self, *exc) -> None:
+        if self.process is None:
+            return
+        stop_process(self.process, self.stop_timeout_s)  # nginx: TERM is the fast shutdown, workers included
+        self._stderr_file.close()
+
+    def _fail(self, message: str) -> NoReturn:
+        self.__exit__(None, None, None)
+        raise RouterError(message)

@@ -1,0 +1,111 @@
+"""The Dockerfile's runtime stage holds what ``resworld serve`` imports and nothing that needs torch.
+
+Docker does not run in the test suite; the Dockerfile is parsed instead: the files the
+runtime stage copies, and the imports of every Python file among them.
+"""
+
+from __future__ import annotations
+
+import ast
+import shlex
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+FIRST_PARTY = ("resworld", "service", "export", "model", "clients", "bench")
+TRAINING_ONLY = ("torch", "torchvision", "onnx", "onnxscript", "safetensors", "matplotlib", "tqdm")
+
+
+def _stages() -> dict[str, list[str]]:
+    """Stage name -> its instructions (continuation lines joined)."""
+    lines, current = [], ""
+    for raw in (ROOT / "Dockerfile").read_text().splitlines():
+        line = raw.split(" #")[0].rstrip() if not raw.lstrip().startswith("#") else ""
+        if not line:
+            continue
+        current += line[:-1] + " " if line.endswith("\\") else line
+        if not line.endswith("\\"):
+            lines.append(current.strip())
+            current = ""
+    stages: dict[str, list[str]] = {}
+    name = None
+    for line in lines:
+        if line.upper().startswith("FROM "):
+            words = line.split()
+            name = words[3] if len(words) >= 4 and words[2].upper() == "AS" else words[1]
+            stages[name] = []
+        elif name is not None:
+            stages[name].append(line)
+    return stages
+
+
+def _copied_sources(stage: list[str]) -> list[str]:
+    """The build-context sources of a stage's COPY/ADD lines (``--from`` copies excluded)."""
+    sources = []
+    for line in stage:
+        words = shlex.split(line)
+        if words[0].upper() not in ("COPY", "ADD"):
+            continue
+        flags = [w for w in words[1:] if w.startswith("--")]
+        if any(f.startswith("--from") for f in flags):
+            continue
+        args = [w for w in words[1:] if not w.startswith("--")]
+        sources += args[:-1]
+    return sources
+
+
+def _python_files(sources: list[str]) -> dict[str, Path]:
+    """Module name -> file of every Python file the sources bring in."""
+    files = {}
+    for source in sources:
+        path = ROOT / source
+        for f in [path] if path.is_file() else sorted(path.rglob("*.py")):
+            if f.suffix == ".py":
+                rel = f.relative_to(ROOT).with_suffix("")
+                parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+                files[".".join(parts)] = f
+    return files
+
+
+def _imports(path: Path) -> set[str]:
+    """Every module a file imports, at any depth (function-level imports included)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
+    return out
+
+
+def test_runtime_stage_copies_no_training_code():
+    runtime = _stages()["runtime"]
+    sources = _copied_sources(runtime)
+    assert sources, "the runtime stage copies the service"
+    tops = {Path(s).parts[0] for s in sources}
+    assert not tops & {"bench", "clients", "weights"}, sources
+    # whole model/ or export/ would bring the network and the exporter (torch) along
+    assert not {"model", "model/", "export", "export/"} & set(sources), sources
+    for module, path in _python_files(sources).items():
+        bad = sorted(m for m in _imports(path) if m.split(".")[0] in TRAINING_ONLY)
+        assert not bad, f"{path.relative_to(ROOT)} (copied into the runtime image) imports {bad}"
+
+
+def test_runtime_stage_copies_every_module_the_service_imports():
+    copied = _python_files(_copied_sources(_stages()["runtime"]))
+    for module, path in copied.items():
+        for imported in _imports(path):
+            if imported.split(".")[0] not in FIRST_PARTY:
+                continue
+            # `from export import custom_ops` names a module, `from export.manifest import X` a name in one
+            candidates = [imported, imported.rsplit(".", 1)[0]]
+            assert any(c in copied for c in candidates), f"{path.relative_to(ROOT)} imports {imported}, which the runtime image lacks"
+
+
+def test_runtime_stage_serves_the_exported_model_as_a_non_root_user():
+    runtime = _stages()["runtime"]
+    text = "\n".join(runtime)
+    assert any(line.startswith("COPY --from=export") and " /model" in line for line in runtime)
+    assert "USER resworld" in text and "'.[serve]'" in text
+    cmd = next(line for line in runtime if line.startswith("CMD"))
+    assert '"serve"' in cmd and '"/model"' in cmd
