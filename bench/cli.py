@@ -1,4 +1,12 @@
-"""``resworld bench``: run the benchmark suite, write docs/BENCHMARKS.md and the JSON."""
+"""``resworld bench``: run the benchmark suite, write the JSON and its Markdown report.
+
+    resworld bench --write-docs              # the full run: docs/benchmarks.json + docs/BENCHMARKS.md
+    resworld bench --smoke --json /tmp/b.json  # a check of the code: /tmp/b.json + /tmp/b.md
+
+Only ``--write-docs`` writes the committed pages in docs/, and a smoke run may not
+(its numbers are not measurements); any other run writes its Markdown beside its
+JSON (``--markdown`` elsewhere).
+"""
 
 from __future__ import annotations
 
@@ -8,7 +16,8 @@ import shlex
 import sys
 from pathlib import Path
 
-DEFAULT_MARKDOWN = "docs/BENCHMARKS.md"
+DOCS_MARKDOWN = "docs/BENCHMARKS.md"
+DOCS_JSON = "docs/benchmarks.json"
 DEFAULT_CHECKPOINT = Path("weights/tiny.safetensors")
 
 
@@ -26,8 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from bench.suite import SECTIONS
 
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, one repetition, no official config (about a minute)")
-    parser.add_argument("--json", required=True, metavar="FILE", help="write the whole run as JSON here")
-    parser.add_argument("--markdown", default=DEFAULT_MARKDOWN, metavar="FILE", help="write the report here (default %(default)s)")
+    parser.add_argument("--json", default=None, metavar="FILE", help=f"write the whole run as JSON here (--write-docs: {DOCS_JSON})")
+    parser.add_argument("--markdown", default=None, metavar="FILE",
+                        help=f"write the report here (default: beside the JSON, FILE.md; --write-docs: {DOCS_MARKDOWN})")
+    parser.add_argument("--write-docs", action="store_true",
+                        help=f"a full run that rewrites the committed {DOCS_JSON} and {DOCS_MARKDOWN}")
     parser.add_argument("--sections", type=_sections, default=tuple(SECTIONS),
                         help=f"comma-separated subset of: {', '.join(SECTIONS)} (default all)")
     parser.add_argument("--threads", type=int, default=None, help="threads for PyTorch, onnxruntime and the server (default: physical cores)")
@@ -55,9 +67,13 @@ def command_line(args: argparse.Namespace) -> str:
     parts = ["resworld", "bench"]
     if args.smoke:
         parts.append("--smoke")
-    parts += ["--json", args.json]
-    if args.markdown != DEFAULT_MARKDOWN:
-        parts += ["--markdown", args.markdown]
+    if args.write_docs:
+        parts.append("--write-docs")
+    json_path, markdown_path = output_paths(args)
+    if json_path != (DOCS_JSON if args.write_docs else None):
+        parts += ["--json", json_path]
+    if markdown_path != default_markdown(json_path, args.write_docs):
+        parts += ["--markdown", markdown_path]
     if tuple(args.sections) != tuple(SECTIONS):
         parts += ["--sections", ",".join(args.sections)]
     for flag, value in (("--threads", args.threads), ("--repeats", args.repeats), ("--tiny-checkpoint", args.tiny_checkpoint)):
@@ -70,11 +86,39 @@ def command_line(args: argparse.Namespace) -> str:
     return shlex.join(parts)
 
 
+def default_markdown(json_path: str, write_docs: bool) -> str:
+    return DOCS_MARKDOWN if write_docs else str(Path(json_path).with_suffix(".md"))
+
+
+def output_paths(args: argparse.Namespace) -> tuple[str, str]:
+    """(JSON path, Markdown path) of a run; ValueError naming the option when they are not allowed.
+
+    The committed pages in docs/ are written by ``--write-docs`` only, and never by a smoke run.
+    """
+    if args.write_docs and args.smoke:
+        raise ValueError("--write-docs: a smoke run's numbers are not measurements; it cannot rewrite docs/")
+    json_path = args.json or (DOCS_JSON if args.write_docs else None)
+    if json_path is None:
+        raise ValueError("--json: required (or --write-docs for the full run that rewrites docs/)")
+    markdown_path = args.markdown or default_markdown(json_path, args.write_docs)
+    if not args.write_docs:
+        docs = Path(DOCS_MARKDOWN).parent.resolve()
+        for flag, path in (("--json", json_path), ("--markdown", markdown_path)):
+            if Path(path).resolve().parent == docs:
+                raise ValueError(f"{flag} {path}: docs/ is written by a full run with --write-docs only")
+    return json_path, markdown_path
+
+
 def run(args: argparse.Namespace) -> int:
     from bench.machine import default_threads
     from bench.report import markdown
     from bench.suite import BenchOptions, run_suite
 
+    try:
+        json_path, markdown_path = output_paths(args)
+    except ValueError as exc:
+        print(f"resworld bench: error: {exc}", file=sys.stderr)
+        return 2
     checkpoint = Path(args.tiny_checkpoint) if args.tiny_checkpoint else (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
     if checkpoint is not None and not checkpoint.is_file():
         print(f"resworld bench: no checkpoint {checkpoint}", file=sys.stderr)
@@ -88,19 +132,20 @@ def run(args: argparse.Namespace) -> int:
     command = command_line(args)
 
     def write(doc: dict) -> None:
-        doc.update(command=command, json_path=args.json, markdown_path=args.markdown)
-        for path in (args.json, args.markdown):
+        doc.update(command=command, json_path=json_path, markdown_path=markdown_path)
+        for path in (json_path, markdown_path):
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
-        Path(args.markdown).write_text(markdown(doc, command))
+        Path(json_path).write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
+        Path(markdown_path).write_text(markdown(doc, command))
 
     doc, _ = run_suite(options, log, on_section=write)  # written after every section, then once complete
     write(doc)
-    print(f"wrote {args.json} and {args.markdown}", file=sys.stderr)
+    print(f"wrote {json_path} and {markdown_path}", file=sys.stderr)
     for key, t in doc["targets"].items():
-        verdict = "-" if t["pass"] is None else ("pass" if t["pass"] else "FAIL")
+        verdict = {None: "-", "pass": "pass", "fail": "FAIL", "within noise": "within noise"}[t["verdict"]]
         value = "-" if t["value"] is None else f"{t['value']:.2f}"
-        print(f"{key:32s} {value:>8s}  target {t['target']:8s} {verdict}")
+        ci = "" if not t.get("ci95") else f"[{t['ci95'][0]:.2f}, {t['ci95'][1]:.2f}]"
+        print(f"{key:34s} {value:>8s} {ci:>16s}  target {t['target']:8s} {verdict}")
     return 1 if doc["errors"] else 0
 
 

@@ -81,6 +81,14 @@ def cpu_flags() -> set[str]:
     return _cpuinfo()[1]
 
 
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15-minute load averages (None where the OS has none)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
 def describe(threads: int) -> dict[str, Any]:
     """The machine description at the top of every report."""
     model, flags, physical, mhz = _cpuinfo()
@@ -88,10 +96,7 @@ def describe(threads: int) -> dict[str, Any]:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         usable = os.cpu_count()
-    try:
-        load = [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        load = None
+    load = load_average()
     info: dict[str, Any] = {
         "cpu_model": model,
         "cpu_mhz": mhz,

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import Manifest, ManifestError
+from export.manifest import Manifest, ManifestError, sha256_file
 
 Log = Callable[[str], None]
 
@@ -56,10 +56,12 @@ class BenchModel:
         }
 
 
-def _export_matches(model_dir: Path, cfg: Any, weights_sha256: str) -> Manifest | None:
+def _export_matches(model_dir: Path, cfg: Any, state_dict_sha256: str) -> Manifest | None:
     """The manifest in ``model_dir`` if it describes exactly this config and these weights."""
     import onnx
     import torch
+
+    from export.rewrites import REWRITES
 
     try:
         manifest = Manifest.load(model_dir, verify=True)
@@ -67,10 +69,12 @@ def _export_matches(model_dir: Path, cfg: Any, weights_sha256: str) -> Manifest 
         return None
     same = (
         manifest.config == json.loads(cfg.to_json())
-        and manifest.weights_sha256 == weights_sha256
+        and manifest.state_dict_sha256 == state_dict_sha256
         and manifest.deform_op == "gridsample"
         and manifest.versions.get("torch") == torch.__version__
         and manifest.versions.get("onnx") == onnx.__version__
+        # exported with every rewrite the exporter has now (an older export would time older graphs)
+        and all(set(manifest.rewrites.get(g, {})) == set(REWRITES) for g in manifest.graphs)
     )
     return manifest if same else None
 
@@ -100,9 +104,8 @@ def prepare_model(
         model = ResWorld(cfg)
         source = f"random-init seed {seed}"
     model.eval()
-    weights_sha256 = state_dict_sha256(model.state_dict())
     model_dir = Path(cache_dir) / name
-    manifest = _export_matches(model_dir, cfg, weights_sha256)
+    manifest = _export_matches(model_dir, cfg, state_dict_sha256(model.state_dict()))
     if manifest is not None:
         log(f"{name}: reusing the export in {model_dir} (hash {manifest.model_hash})")
         return BenchModel(name, cfg, model_dir, manifest, model, source, True, 0.0)
@@ -111,7 +114,7 @@ def prepare_model(
     # parity with PyTorch is the exporter's own test; the stages section reports the difference it sees
     manifest = export_model(
         cfg, model_dir, model=model, seed=seed, weights_source=source, trained=checkpoint is not None,
-        weights_sha256=weights_sha256, validate=False, log=None,
+        weights_file_sha256=sha256_file(checkpoint) if checkpoint is not None else None, validate=False, log=None,
     )
     took = time.perf_counter() - start
     log(f"{name}: exported in {took:.0f} s")
@@ -149,18 +152,20 @@ def ort_runtime(
         return load_model(model_dir, options)
     manifest = Manifest.load(model_dir, verify=False)
     sessions = {
-        graph: ort.InferenceSession(str(path), sess_options=session_options(options, manifest), providers=list(options.providers))
+        graph: ort.InferenceSession(str(path), sess_options=session_options(options, manifest), providers=options.provider_list())
         for graph, path in files.items()
     }
-    return ModelRuntime(Path(model_dir), manifest, sessions)
+    return ModelRuntime(Path(model_dir), manifest, sessions, options)
 
 
-def torch_runner(bench_model: BenchModel, autocast_dtype: Any = None) -> RunGraph:
+def torch_runner(bench_model: BenchModel, autocast_dtype: Any = None, compile_mode: str | None = None) -> RunGraph:
     """The stage modules of ``bench_model`` behind the ``run(graph, **feeds)`` interface.
 
     The modules are the exporter's own wrappers (``export.exporter.stage_module``), so
     PyTorch computes exactly what each graph computes. ``autocast_dtype``
-    (``torch.bfloat16``) runs them under CPU autocast.
+    (``torch.bfloat16``) runs them under CPU autocast. ``compile_mode`` wraps each
+    module in ``torch.compile`` (inductor, that mode: "default", "max-autotune", ...);
+    the first call of each graph compiles it.
     """
     import contextlib
 
@@ -171,6 +176,8 @@ def torch_runner(bench_model: BenchModel, autocast_dtype: Any = None) -> RunGrap
 
     graph_specs = specs.graph_specs(bench_model.cfg)
     modules = {name: stage_module(bench_model.torch_model, spec) for name, spec in graph_specs.items()}
+    if compile_mode is not None:
+        modules = {name: torch.compile(m, backend="inductor", mode=compile_mode, dynamic=False) for name, m in modules.items()}
 
     def run(graph: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
         spec = graph_specs[graph]

@@ -9,8 +9,13 @@
   Only convolutions are quantised: the bev stage's MatMuls project BEV points into
   the cameras (metres and pixels), and at int8 they move the trained tiny model's
   waypoints by up to 1.6 m (Conv only: 0.2 m); the head's attention MatMuls add
-  0.3 m more. Two variants: image + bev stages (head fp32: the attention and the
-  deformable sampling, little compute) and all three graphs.
+  0.3 m more. Variants (``INT8_VARIANTS``): image + bev stages (head fp32: the
+  attention and the deformable sampling, little compute), all three graphs, the
+  image stage alone, and all three in QOperator format (QLinearConv nodes; tiny
+  only). The variant that serves (``choose_int8``) is the fastest whose open-loop
+  L2 moved by at most 2 % with the collision rate not higher; it and the headline
+  variant are then timed against fp32 in alternating rounds for the speedups'
+  bootstrap intervals.
 * **fp16**: ``onnxruntime.transformers.float16`` conversion with float32 I/O, on
   the CPU execution provider; **bf16**: PyTorch CPU autocast (oneDNN, AVX-512 BF16 /
   AMX), only where the CPU reports those flags. What the CPU or runtime does not
@@ -33,16 +38,26 @@ import numpy as np
 
 from export.manifest import GRAPH_NAMES
 from export.pipeline import plan_offline
-from export.quantize import QUANT_OPS, quantize_in_subprocess, record_feeds, render_dataset
+from export.quantize import Recipe, quantize_in_subprocess, record_feeds, render_dataset
 
 from bench.machine import cpu_flags
 from bench.models import RunGraph, ort_runtime, torch_runner
 from bench.report import fmt, fmt_ms, fmt_x
-from bench.timing import measure, ratio
+from bench.timing import measure, ratio, ratio_ci
 from bench.workload import stateful_step
 
-INT8_VARIANTS = {"int8 (image + bev)": ("image_stage", "bev_stage"), "int8 (all graphs)": GRAPH_NAMES}
+# recipe tag -> the recipe; every tag's graphs are quantised once (all three) and cached
+RECIPES: dict[str, Recipe] = {"qdq": Recipe(), "qoperator": Recipe(quant_format="qoperator")}
+# label -> (recipe tag, the graphs that use its int8 copy); tiny tries every variant, official the QDQ ones
+INT8_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "int8 (image + bev)": ("qdq", ("image_stage", "bev_stage")),
+    "int8 (all graphs)": ("qdq", GRAPH_NAMES),
+    "int8 (image only)": ("qdq", ("image_stage",)),
+    "int8 QOperator (all graphs)": ("qoperator", GRAPH_NAMES),
+}
+OFFICIAL_INT8 = ("int8 (image + bev)", "int8 (all graphs)")  # official's calibration runs take minutes per recipe
 HEADLINE_INT8 = "int8 (image + bev)"
+L2_CHANGE_PCT_MAX = 2.0  # DESIGN section 4: int8 may move the open-loop L2 by at most 2 %
 SLOW_FACTOR = 3.0  # a probed variant this much slower than fp32 on one image-stage call is not measured further
 PROBED = ("onnxruntime fp16",)  # variants that may lack fast CPU kernels (minutes per official frame)
 
@@ -59,26 +74,30 @@ def ensure_dataset(cache_dir: Path, height: int, width: int, scenes: int, frames
 # --------------------------------------------------------------------------- quantisation
 
 
-def ensure_int8(ctx, bm, recorded: dict[str, list[dict[str, np.ndarray]]], calib_id: str) -> Path:
-    """The quantised graphs of ``bm`` (all three; variants pick which to use), cached."""
+def ensure_int8(ctx, bm, recorded: dict[str, list[dict[str, np.ndarray]]], calib_id: str, tag: str = "qdq") -> Path:
+    """The graphs of ``bm`` quantised by recipe ``tag`` (all three; variants pick which to use), cached."""
     import onnxruntime as ort
 
-    out = Path(ctx.options.cache_dir) / f"{bm.name}-int8"
-    stamp = _int8_stamp(bm, calib_id, ort.__version__)
+    out = _int8_dir(ctx, bm, tag)
+    stamp = _int8_stamp(bm, calib_id, ort.__version__, RECIPES[tag])
     if _int8_cached(out, stamp):
         return out
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     for graph in GRAPH_NAMES:
-        ctx.log(f"precision: quantising {bm.name} {graph} on {len(recorded[graph])} calibration inputs")
-        quantize_in_subprocess(bm.model_dir / bm.manifest.graphs[graph].file, out / f"{graph}.onnx", recorded[graph])
+        ctx.log(f"precision: quantising {bm.name} {graph} ({tag}) on {len(recorded[graph])} calibration inputs")
+        quantize_in_subprocess(bm.model_dir / bm.manifest.graphs[graph].file, out / f"{graph}.onnx", recorded[graph], RECIPES[tag])
     (out / "quantization.json").write_text(json.dumps(stamp, indent=2) + "\n")
     return out
 
 
-def _int8_stamp(bm, calib_id: str, ort_version: str) -> dict[str, Any]:
+def _int8_dir(ctx, bm, tag: str) -> Path:
+    return Path(ctx.options.cache_dir) / (f"{bm.name}-int8" if tag == "qdq" else f"{bm.name}-int8-{tag}")
+
+
+def _int8_stamp(bm, calib_id: str, ort_version: str, recipe: Recipe) -> dict[str, Any]:
     return {"model_hash": bm.manifest.model_hash, "calibration": calib_id, "onnxruntime": ort_version,
-            "ops": list(QUANT_OPS), "format": "QDQ per-channel s8 weights u8 activations MinMax", "pre_process": False}
+            "recipe": recipe.to_dict(), "pre_process": False}
 
 
 def _int8_cached(out: Path, stamp: dict[str, Any]) -> bool:
@@ -86,19 +105,22 @@ def _int8_cached(out: Path, stamp: dict[str, Any]) -> bool:
     return path.is_file() and json.loads(path.read_text()) == stamp and all((out / f"{g}.onnx").is_file() for g in GRAPH_NAMES)
 
 
-def _int8_for(ctx, bm, fp32_files: dict[str, Path], config: dict[str, Any], samples, calib_id: str) -> Path:
-    """The cached int8 graphs, or: record the calibration inputs with fp32 sessions (then dropped) and quantise."""
+def _int8_for(ctx, bm, fp32_files: dict[str, Path], config: dict[str, Any], samples, calib_id: str, tags) -> dict[str, Path]:
+    """The cached int8 graphs of every recipe in ``tags``; the calibration inputs are recorded once with
+    fp32 sessions (then dropped) when any recipe still has to be quantised."""
     import onnxruntime as ort
 
-    out = Path(ctx.options.cache_dir) / f"{bm.name}-int8"
-    if _int8_cached(out, _int8_stamp(bm, calib_id, ort.__version__)):
-        return out
-    ctx.log(f"precision ({bm.name}): recording calibration inputs from {len(samples)} samples")
-    fp32 = ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), fp32_files)
-    recorded = record_feeds(fp32.run, config, samples)
-    del fp32
-    gc.collect()
-    return ensure_int8(ctx, bm, recorded, calib_id)
+    out = {tag: _int8_dir(ctx, bm, tag) for tag in tags}
+    todo = [t for t in tags if not _int8_cached(out[t], _int8_stamp(bm, calib_id, ort.__version__, RECIPES[t]))]
+    if todo:
+        ctx.log(f"precision ({bm.name}): recording calibration inputs from {len(samples)} samples")
+        fp32 = ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), fp32_files)
+        recorded = record_feeds(fp32.run, config, samples)
+        del fp32
+        gc.collect()
+        for tag in todo:
+            ensure_int8(ctx, bm, recorded, calib_id, tag)
+    return out
 
 
 def ensure_fp16(ctx, bm) -> Path:
@@ -179,14 +201,20 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
     ctx.release_runtimes()
     fp32_files = {g: bm.model_dir / m.graphs[g].file for g in GRAPH_NAMES}
     config_dict = bm.cfg.to_dict()
-    int8_dir = _int8_for(ctx, bm, fp32_files, config_dict, calib_samples, f"{root.name}:train:{len(calib_samples)}")
+    int8_labels = [k for k in INT8_VARIANTS if config != "official" or k in OFFICIAL_INT8]
+    tags = sorted({INT8_VARIANTS[k][0] for k in int8_labels})
+    int8_dirs = _int8_for(ctx, bm, fp32_files, config_dict, calib_samples, f"{root.name}:train:{len(calib_samples)}", tags)
 
-    variants: dict[str, Callable[[], RunGraph]] = {
-        "onnxruntime fp32": lambda: ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), fp32_files).run,
-    }
-    for label, graphs in INT8_VARIANTS.items():
-        files = {g: (int8_dir / f"{g}.onnx" if g in graphs else fp32_files[g]) for g in GRAPH_NAMES}
-        variants[label] = lambda files=files: ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), files).run
+    def make_runtime(files: dict[str, Path]):
+        return ort_runtime(bm.model_dir, ctx.threads, "all", ctx.ort_config(), files)
+
+    int8_files: dict[str, dict[str, Path]] = {}
+    variants: dict[str, Callable[[], RunGraph]] = {"onnxruntime fp32": lambda: make_runtime(fp32_files).run}
+    for label in int8_labels:
+        tag, graphs = INT8_VARIANTS[label]
+        files = {g: (int8_dirs[tag] / f"{g}.onnx" if g in graphs else fp32_files[g]) for g in GRAPH_NAMES}
+        int8_files[label] = files
+        variants[label] = lambda files=files: make_runtime(files).run
     variants["onnxruntime fp16"] = lambda: ort_runtime(
         bm.model_dir, ctx.threads, "all", ctx.ort_config(), {g: ensure_fp16(ctx, bm) / f"{g}.onnx" for g in GRAPH_NAMES}).run
     variants["PyTorch fp32"] = lambda: torch_runner(bm)
@@ -236,8 +264,25 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
             "samples": acc["samples"],
         })
         rows.append(row)
+    chosen = choose_int8(rows)
+    paired = None
+    if chosen is not None:
+        # fp32 and the int8 copies timed in alternating rounds: the speedups' intervals come from these
+        labels = [chosen] + ([HEADLINE_INT8] if HEADLINE_INT8 != chosen and HEADLINE_INT8 in int8_files else [])
+        runs = {"onnxruntime fp32": make_runtime(fp32_files).run}
+        runs.update({label: make_runtime(int8_files[label]).run for label in labels})
+        ctx.log(f"precision ({bm.name}): fp32 vs {', '.join(labels)} per frame, alternating rounds")
+        timed = ctx.measure_side_by_side({label: (lambda run=run: stateful_step(run, work)) for label, run in runs.items()})
+        fp32_t = timed.pop("onnxruntime fp32")
+        paired = {"fp32": fp32_t.to_dict(), "variants": {
+            label: {"timing": t.to_dict(), "speedup": ratio(fp32_t.median_ms, t.median_ms), "speedup_ci": ratio_ci(fp32_t, t)}
+            for label, t in timed.items()}}
+        del runs
+        gc.collect()
     return {
         "model": bm.name,
+        "chosen_int8": chosen,
+        "paired": paired,
         "dataset": str(root),
         "calibration_samples": len(calib_samples),
         "held_out_samples": len(eval_samples),
@@ -247,6 +292,31 @@ def _precision_for(ctx, config: str) -> dict[str, Any]:
     }
 
 
+def l2_change_pct(row: dict[str, Any]) -> tuple[float | None, float | None]:
+    """(VAD-style L2 change in % of fp32's L2, collision change in points) of one variant's row."""
+    vad = (row.get("metrics") or {}).get("vad") or next(iter((row.get("metrics") or {}).values()), {})
+    l2, change = vad.get("l2_avg_m"), vad.get("l2_change_m")
+    if l2 is None or change is None or l2 - change == 0:
+        return None, vad.get("collision_change_pct")
+    return 100.0 * change / (l2 - change), vad.get("collision_change_pct")
+
+
+def choose_int8(rows: list[dict[str, Any]]) -> str | None:
+    """The fastest int8 variant (per frame) whose L2 moved by at most 2 % and whose collision rate did not
+    rise; None when no int8 variant ran. Where none keeps the accuracy, the fastest one is named anyway
+    (its accuracy row says what it costs)."""
+    int8 = [r for r in rows if r["variant"] in INT8_VARIANTS and r.get("per_frame")]
+    if not int8:
+        return None
+
+    def keeps_accuracy(r: dict[str, Any]) -> bool:
+        pct, collision = l2_change_pct(r)
+        return pct is not None and abs(pct) <= L2_CHANGE_PCT_MAX and (collision or 0.0) <= 0.0
+
+    pool = [r for r in int8 if keeps_accuracy(r)] or int8
+    return min(pool, key=lambda r: r["per_frame"]["median_ms"])["variant"]
+
+
 def run_precision(ctx) -> dict[str, Any]:
     configs = {c: _precision_for(ctx, c) for c in ctx.configs()}
     head_cfg = "official" if "official" in configs else "tiny"
@@ -254,9 +324,25 @@ def run_precision(ctx) -> dict[str, Any]:
     accuracy = None
     if int8.get("max_waypoint_diff_m") is not None:
         accuracy = f"max waypoint diff {int8['max_waypoint_diff_m']:.3f} m vs fp32 on {configs[head_cfg]['held_out_samples']} held-out samples"
-    headline = {"config": head_cfg, "variant": HEADLINE_INT8, "int8_speedup": int8.get("per_frame_speedup"),
+    paired = (configs[head_cfg].get("paired") or {}).get("variants", {}).get(HEADLINE_INT8) or {}
+    headline = {"config": head_cfg, "variant": HEADLINE_INT8, "int8_speedup": paired.get("speedup", int8.get("per_frame_speedup")),
+                "int8_speedup_ci": paired.get("speedup_ci"),
                 "int8_image_stage_speedup": int8.get("image_stage_speedup"), "accuracy": accuracy}
-    return {"configs": configs, "headline": headline, "threads": ctx.threads}
+    return {"configs": configs, "headline": headline, "threads": ctx.threads, "trained_tiny": trained_tiny(configs.get("tiny"))}
+
+
+def trained_tiny(result: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The int8 ratios of the trained tiny model: the chosen variant's paired speedup and its L2 change."""
+    if not result or not result.get("chosen_int8") or not str(result.get("weights", "")).startswith("checkpoint"):
+        return None
+    label = result["chosen_int8"]
+    row = next(r for r in result["rows"] if r["variant"] == label)
+    paired = ((result.get("paired") or {}).get("variants") or {}).get(label) or {}
+    pct, collision = l2_change_pct(row)
+    note = (f"{label}: L2 change {fmt(pct, '+.2f')} %, collision change {fmt(collision, '+.2f')} points on "
+            f"{result['held_out_samples']} held-out samples")
+    return {"variant": label, "speedup": paired.get("speedup"), "speedup_ci": paired.get("speedup_ci"),
+            "l2_change_pct": pct, "collision_change_pct": collision, "note": note}
 
 
 def markdown_precision(result: dict[str, Any]) -> list[str]:
@@ -265,8 +351,8 @@ def markdown_precision(result: dict[str, Any]) -> list[str]:
         "synthetic samples: max |waypoint - fp32 waypoint| over all command modes (m), and the open-loop metrics "
         "(VAD-style average L2 in m, collision rate in %) with their change vs fp32.",
         "",
-        "int8 recipe: static QDQ, per-channel int8 weights, uint8 activations, MinMax ranges from the calibration "
-        "frames; convolutions only. The bev stage's MatMuls project BEV points into the cameras (metres, pixels): "
+        "int8 recipe: static QDQ (QLinearConv nodes in the QOperator variant), per-channel int8 weights, uint8 "
+        "activations, MinMax ranges from the calibration frames; convolutions only. The bev stage's MatMuls project BEV points into the cameras (metres, pixels): "
         "quantised, they moved the trained tiny model's waypoints by up to 1.6 m (convolutions only: 0.2 m).",
         "",
     ]
@@ -291,6 +377,16 @@ def markdown_precision(result: dict[str, Any]) -> list[str]:
                 f"| {r['variant']} | {fmt_ms(r['per_frame'])} | **{fmt_x(r['per_frame_speedup'])}** | {fmt_ms(r['image_stage'])} "
                 f"| {fmt_x(r['image_stage_speedup'])} | {fmt(r['max_waypoint_diff_m'], '.4f')} | {l2} | {cr} |"
             )
+        paired = c.get("paired")
+        if paired:
+            parts = []
+            for label, v in paired["variants"].items():
+                ci = v.get("speedup_ci")
+                parts.append(f"{label} {fmt_x(v['speedup'])}" + (f" (95 % interval {ci[0]:.2f} to {ci[1]:.2f})" if ci else "")
+                             + f", {v['timing']['repeats']} rounds")
+            lines += ["", f"Serving choice (fastest int8 that keeps L2 within {L2_CHANGE_PCT_MAX:g} % and collisions not higher): "
+                      f"**{c['chosen_int8']}**. Against fp32 ({fmt_ms(paired['fp32'])} ms) in alternating rounds: "
+                      + "; ".join(parts) + "."]
         lines.append("")
     weights = {c["weights"] for c in result["configs"].values()}
     if any(w.startswith("random-init") for w in weights):

@@ -27,7 +27,7 @@ import numpy as np
 from export.manifest import GRAPH_NAMES
 
 from bench.report import fmt, fmt_ms, fmt_x
-from bench.timing import Timing, ratio
+from bench.timing import Timing, rate_ci, ratio
 from bench.workload import stage_feeds
 
 CONV_KERNELS = ("Conv", "FusedConv", "NchwcConv", "QLinearConv", "ConvInteger", "ConvTranspose")
@@ -209,10 +209,42 @@ def run_roofline(ctx) -> dict[str, Any]:
         configs[config] = {"model": bm.name, "stages": stages}
     head_cfg = "official" if "official" in configs else "tiny"
     image = configs[head_cfg]["stages"]["image_stage"]
+    image_ci = rate_ci(100.0 * image["flop_per_call"] / 1e6 / peak_gflops, image["timing"]) if peak_gflops else None
     headline = {"config": head_cfg, "image_stage_pct_of_peak": image["pct_of_peak"], "peak_gflops": peak_gflops,
-                "image_stage_gflops": image["achieved_gflops"],
+                "image_stage_pct_of_peak_ci": image_ci, "image_stage_gflops": image["achieved_gflops"],
                 "conv_kernel_pct_of_peak": image["conv_kernel_pct_of_peak"]}
-    return {"peak": peak, "configs": configs, "headline": headline, "threads": ctx.threads}
+    return {"peak": peak, "configs": configs, "headline": headline, "threads": ctx.threads,
+            "tiny_frame": tiny_frame(ctx, configs, peak_gflops)}
+
+
+def tiny_frame(ctx, configs: dict[str, Any], peak_gflops: float | None) -> dict[str, Any] | None:
+    """The served tiny warp frame against the peak: its FLOPs (image + bev + head, one frame) over the
+    engine's stateful time from section 2 (``Engine.run_batch``, numpy glue included), else over the
+    graphs-only per-frame time of section 1."""
+    if not peak_gflops or "tiny" not in configs:
+        return None
+    stages = configs["tiny"]["stages"]
+    flop = sum(s["flop_per_call"] for s in stages.values())  # warp: every stage once per new frame
+    row = next((r for r in (ctx.results.get("stateful") or {}).get("rows", [])
+                if r["config"] == "tiny" and r["temporal_mode"] == "warp"), None)
+    if row is not None:
+        timing, source = row["stateful_engine"], "section 2, Engine.run_batch (stateful, batch 1)"
+    else:
+        per_frame = (ctx.results.get("stages") or {}).get("configs", {}).get("tiny", {}).get("per_frame")
+        if not per_frame:
+            return None
+        timing, source = per_frame["onnxruntime"], "section 1, the three graphs (stateful feeds)"
+    scale = 100.0 * flop / 1e6 / peak_gflops  # % of peak = scale / ms
+    kernels = {g: s["profile"]["kernel_ms"] for g, s in stages.items()}
+    conv = {g: s["conv_kernel_ms"] for g, s in stages.items()}
+    return {
+        "gflop": flop / 1e9, "timing": timing, "source": source, "peak_gflops": peak_gflops,
+        "pct_of_peak": scale / timing["median_ms"], "pct_of_peak_ci": rate_ci(scale, timing),
+        # the most the frame could reach if everything but the convolution kernels took no time
+        "conv_only_pct_of_peak": scale / sum(conv.values()) if sum(conv.values()) else None,
+        "kernel_ms": kernels, "conv_kernel_ms": conv,
+        "ms_at_50_pct": flop / 1e6 / (0.5 * peak_gflops),
+    }
 
 
 def markdown_roofline(result: dict[str, Any]) -> list[str]:
@@ -260,6 +292,18 @@ def markdown_roofline(result: dict[str, Any]) -> list[str]:
             lines.append(f"- {config} `{graph}` ({fmt(p['kernel_ms'], '.2f')} ms in kernels per run): "
                          + ", ".join(f"{o['op']} {o['ms']:.2f} ({100 * o['share']:.0f} %, {o['nodes']} nodes)" for o in top))
     lines += ["", bound_text(result)]
+    frame = result.get("tiny_frame")
+    if frame:
+        ci = frame.get("pct_of_peak_ci")
+        conv = frame["conv_kernel_ms"]
+        lines += ["", f"**Served tiny frame**: {frame['gflop']:.2f} GFLOP in {frame['timing']['median_ms']:.2f} ms "
+                  f"({frame['source']}) = **{frame['pct_of_peak']:.1f} % of peak**"
+                  + (f" (95 % interval {ci[0]:.1f} to {ci[1]:.1f})" if ci else "")
+                  + f"; 50 % needs {frame['ms_at_50_pct']:.1f} ms. Its convolution kernels alone take "
+                  f"{sum(conv.values()):.2f} ms ({', '.join(f'{g} {v:.2f}' for g, v in conv.items())}): with every other op "
+                  f"free the frame would reach {fmt(frame['conv_only_pct_of_peak'], '.0f')} % of peak, so the rest of the "
+                  "profile above (the head's hundreds of small ops, the bev stage's GridSample) is what stands between the "
+                  "frame and the target."]
     return lines
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from bench.report import fmt, fmt_bytes
 from bench.server import ServerProcess
-from bench.timing import ratio
+from bench.timing import bootstrap_ci, ratio
 
 ENCODING_TYPES = {"json": "application/json", "msgpack": "application/msgpack"}
 
@@ -102,6 +102,8 @@ def _summarise(rows: list[dict[str, float]]) -> dict[str, float]:
         "client_minus_server_ms": med(client - total),
         "overhead_ms": med(overhead),
         "overhead_pct": med(100.0 * overhead / model),
+        # per-request values are independent draws: resample requests
+        "overhead_pct_ci": bootstrap_ci(lambda r: np.median(r, axis=1), 100.0 * overhead / model) if len(rows) else None,
         "server_overhead_pct": med(100.0 * (total - model) / model),
         "body_bytes": med([r["body_bytes"] for r in rows]),
         "reply_bytes": med([r["reply_bytes"] for r in rows]),
@@ -376,7 +378,53 @@ def run_memory(ctx) -> dict[str, Any]:
             "rss_growth_per_session_bytes": growth,
             "rss_growth_vs_cached": ratio(growth, per_session),
         })
-    return {"modes": modes, "counts": list(counts)}
+    return {"modes": modes, "counts": list(counts), "after_warmup": _rss_after_warmup(ctx)}
+
+
+WARMUP_BATCH_SIZES = (1, 8)
+ARENA_VARIANTS = {
+    "arena on (default)": {},
+    "arena on, same_as_requested": {"arena_extend_strategy": "same_as_requested"},
+    "arena off": {"enable_cpu_mem_arena": "false"},
+}
+
+
+def _rss_after_warmup(ctx) -> list[dict[str, Any]]:
+    """Server RSS once ready (warm-up at batch 1 and ``max_batch_size`` done), per config, temporal mode,
+    max_batch_size and CPU-arena setting; then one frame's latency at batch 1, what the arena is for."""
+    from clients.sdk import PlanRequest, encode, frame_from_world
+
+    models = [("tiny", "warp"), ("tiny", "project")] + ([] if ctx.smoke else [("official", "project")])
+    rows = []
+    for config, mode in models:
+        bm = ctx.model(config, mode)
+        ctx.release_runtimes()
+        m = bm.manifest
+        world = _world_frames(ctx, m.image_height, m.image_width, 1)[0]
+        frame = frame_from_world(world, session_id="rss", image_format="raw")
+        for batch in WARMUP_BATCH_SIZES:
+            for label, fields in ARENA_VARIANTS.items():
+                ctx.log(f"memory ({bm.name}): RSS after warm-up, max_batch_size {batch}, {label}")
+                settings = _server_settings(ctx, max_batch_size=batch, max_queue_size=max(64, batch))
+                with ServerProcess(bm.model_dir, settings, ctx.ort_config(), ready_timeout_s=900.0, runtime_fields=fields) as server:
+                    ready = server.rss()
+                    latencies = []
+                    with httpx.Client(timeout=600.0) as client:
+                        for i in range(2 if ctx.smoke or config == "official" else 5):
+                            body = encode(PlanRequest(frames=[frame.model_copy(update={"timestamp": 0.5 * i})]), "msgpack")
+                            start = time.perf_counter()
+                            r = client.post(f"{server.url}/v1/plan", content=body, headers={"Content-Type": ENCODING_TYPES["msgpack"], "Accept": ENCODING_TYPES["msgpack"]})
+                            latencies.append((time.perf_counter() - start) * 1e3)
+                            if r.status_code != 200:
+                                raise RuntimeError(f"plan failed: {r.status_code} {r.content[:300]!r}")
+                    after = server.rss()
+                rows.append({
+                    "config": config, "temporal_mode": mode, "model": bm.name, "max_batch_size": batch, "arena": label,
+                    "runtime_fields": fields, "rss_after_warmup_bytes": ready.get("VmRSS"), "peak_rss_bytes": ready.get("VmHWM"),
+                    "rss_after_frames_bytes": after.get("VmRSS"),
+                    "frame_ms_median": float(np.median(latencies[1:] or latencies)),
+                })
+    return rows
 
 
 def markdown_memory(result: dict[str, Any]) -> list[str]:
@@ -403,4 +451,14 @@ def markdown_memory(result: dict[str, Any]) -> list[str]:
         cells = " | ".join(fmt_bytes(r["rss_bytes"]) for r in m["rss"])
         lines.append(f"| {m['temporal_mode']} | {fmt_bytes(m['rss_baseline_bytes'])} | {cells} | {fmt_bytes(m['rss_growth_per_session_bytes'])} "
                      f"| {fmt(m['rss_growth_vs_cached'], '.2f')} |")
+    rows = result.get("after_warmup") or []
+    if rows:
+        lines += ["", "Server RSS once `/readyz` is ready (warm-up ran batch 1 and batch `max_batch_size`; onnxruntime's CPU "
+                  "arena keeps each session's peak), then after single-frame requests, by CPU-arena setting "
+                  "(`RuntimeOptions.enable_cpu_mem_arena`, `arena_extend_strategy`); client latency of those frames beside it:",
+                  "", "| model | max_batch_size | arena | RSS after warm-up | peak RSS | RSS after frames | frame ms (client) |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['model']} | {r['max_batch_size']} | {r['arena']} | {fmt_bytes(r['rss_after_warmup_bytes'])} "
+                         f"| {fmt_bytes(r['peak_rss_bytes'])} | {fmt_bytes(r['rss_after_frames_bytes'])} | {fmt(r['frame_ms_median'], '.1f')} |")
     return lines

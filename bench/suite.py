@@ -17,12 +17,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.machine import describe
+from bench.machine import describe, load_average
 from bench.timing import Timing, measure
 
 # name -> (module, title); run order: the sections that share exports and timings come first
 SECTIONS: dict[str, tuple[str, str]] = {
     "stages": ("bench.stages", "1. onnxruntime vs PyTorch eager"),
+    "torch_best": ("bench.torch_best", "1b. onnxruntime vs the best PyTorch (threads, OpenMP wait policy, torch.compile)"),
     "stateful": ("bench.stateful", "2. Stateful vs stateless per-frame cost"),
     "overhead": ("bench.service", "3. Service overhead at concurrency 1"),
     "concurrency": ("bench.service", "4. Concurrency sweep and dynamic batching"),
@@ -244,6 +245,7 @@ def run_suite(
     peak_rss: dict[str, int] = {}  # MiB of this process after each section (servers and quantiser are children)
 
     def document(complete: bool) -> dict[str, Any]:
+        machine["load_average_at_end"] = load_average()  # at the last write: the run's end once complete
         ratios, targets = ratios_and_targets(ctx.results, options.smoke)
         return {
             "smoke": options.smoke,

@@ -37,7 +37,7 @@ def test_json_has_the_ratios_beside_the_tables(smoke_run):
     _, doc, _ = smoke_run
     assert tuple(doc["ratios"]) == RATIO_KEYS
     for key, value in doc["ratios"].items():
-        if key == "ort_vs_torch_official":
+        if key.endswith("_official"):
             assert value is None  # smoke skips official
         else:
             assert isinstance(value, float) and value == value, key  # a number, not NaN
@@ -64,6 +64,18 @@ def test_section_contents(smoke_run):
     memory = {m["temporal_mode"]: m for m in s["memory"]["modes"]}
     assert memory["warp"]["cached_bytes_per_frame"] > 0 and memory["project"]["cached_bytes_per_frame"] > 0
     assert [r["sessions"] for r in memory["warp"]["rss"]] == doc["sections"]["memory"]["counts"]
+    warm = s["memory"]["after_warmup"]
+    assert {(r["temporal_mode"], r["max_batch_size"], r["arena"]) for r in warm} >= {("warp", 8, "arena off"), ("project", 1, "arena on (default)")}
+    assert all(r["rss_after_warmup_bytes"] > 0 for r in warm)
+    best = s["torch_best"]["configs"]["tiny"]
+    eager = [r for r in best["rows"] if not r["compile"]]
+    assert {(r["threads"], r["wait_policy"]) for r in eager} >= {(1, "PASSIVE"), (1, "ACTIVE")}
+    assert all("error" not in r and r["max_abs_trajectory_diff_m"] < 1e-3 for r in eager)
+    assert best["best"] in {r["variant"] for r in eager}
+    frame = s["roofline"]["tiny_frame"]
+    assert frame["gflop"] > 0 and frame["pct_of_peak"] > 0 and "Engine.run_batch" in frame["source"]
+    trained = s["precision"]["trained_tiny"]
+    assert trained is None or trained["variant"] in variants
 
 
 def test_markdown_report(smoke_run):
