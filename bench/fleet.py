@@ -279,8 +279,9 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     lines += [
         "",
         "The in-process store keeps references to the same immutable history the replica holds, so its",
-        "commit costs about a microsecond; Redis copies the frame's bytes over loopback once (one Lua call:",
-        "version check, the new frame, the dropped frame, TTLs, metadata). The official rows compare",
+        "commit costs about a microsecond; Redis copies the frame's bytes over loopback once (one round trip:",
+        "a SET of the new frame's blob and one script for the version check, the dropped frame, TTLs and",
+        "metadata). The official rows compare",
         "against a tiny frame only for scale: an official frame's model time is seconds on this CPU, so",
         "its write is a few percent of it at this bandwidth.",
         "",
@@ -295,8 +296,8 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     lines += [
         "",
         f"Median ratio {statistics.median(ratios):.2f}x. The first frame includes nginx's refused connect to the dead "
-        "replica, its retry on the next one on the ring, and that replica loading the session (a few frames' "
-        "blobs) from the store; against a model time of tens of milliseconds that is inside the frame-to-frame spread.",
+        "replica, its retry on the next one on the ring, a new upstream connection, and that replica loading the "
+        "session (its cached frames' blobs) from the store before it plans.",
         "",
         "## One replica vs two on this machine",
         "",
@@ -313,7 +314,8 @@ def markdown(doc: dict[str, Any], command: str) -> str:
         lines += [
             "",
             f"Two replicas / one: {statistics.median(by_n[2]) / statistics.median(by_n[1]):.2f}x throughput. Both fleets share "
-            "the same 2 cores, so a second replica adds no compute here; it buys failover, not speed.",
+            "the same cores: a second replica adds no compute, only a second process in which the Python and onnxruntime "
+            "parts of different requests overlap. On separate machines replicas add capacity; here they buy failover.",
         ]
     return "\n".join(lines) + "\n"
 

@@ -293,7 +293,9 @@ def busy_text(m: dict[str, Any]) -> str | None:
 
 # the soak page is written by `make soak` (bench/soak.py), not by this report: a link survives regeneration
 SOAK_LINK = ("Soak (16 sessions for 10 minutes: p50/p99 over time, server RSS slope) and open-loop overload "
-             "(4x capacity: 200 / 503 + Retry-After / timeouts): [SOAK.md](SOAK.md), written by `make soak`.")
+             "(4x capacity: 200 / 503 + Retry-After / timeouts): [SOAK.md](SOAK.md), written by `make soak`. "
+             "The history store's write-through cost, failover and one replica against two: [FLEET.md](FLEET.md), "
+             "written by `make bench-fleet`.")
 
 
 def markdown(doc: dict[str, Any], command: str) -> str:

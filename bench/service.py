@@ -383,8 +383,8 @@ def run_memory(ctx) -> dict[str, Any]:
 
 WARMUP_BATCH_SIZES = (1, 8)
 ARENA_VARIANTS = {
-    "arena on (default)": {},
-    "arena on, same_as_requested": {"arena_extend_strategy": "same_as_requested"},
+    "arena on": {"enable_cpu_mem_arena": "true"},
+    "arena on, same_as_requested": {"enable_cpu_mem_arena": "true", "arena_extend_strategy": "same_as_requested"},
     "arena off": {"enable_cpu_mem_arena": "false"},
 }
 

@@ -138,7 +138,7 @@ class PlanService:
                     providers=tuple(s.providers),
                     provider_options=s.provider_options,
                     io_binding=s.io_binding,
-                    enable_cpu_mem_arena=s.enable_cpu_mem_arena,
+                    enable_cpu_mem_arena=self.cpu_mem_arena(),
                     arena_extend_strategy=s.arena_extend_strategy,
                 ),
             )
@@ -162,6 +162,15 @@ class PlanService:
         self.status = "ready"
         self.metrics.ready.set(1)
         log.info("model %s %s (%s, %s) ready", self.manifest.model_name, self.manifest.model_version, self.manifest.model_hash, self.manifest.temporal_mode)
+
+    # the official input size: from here up, onnxruntime's CPU arena keeps gigabytes of warm-up peak
+    ARENA_OFF_FROM_PIXELS = 256 * 704
+
+    def cpu_mem_arena(self) -> bool:
+        """The ``enable_cpu_mem_arena`` setting, or the model's default when it is unset."""
+        if self.settings.enable_cpu_mem_arena is not None:
+            return self.settings.enable_cpu_mem_arena
+        return int(self.manifest.image_height) * int(self.manifest.image_width) < self.ARENA_OFF_FROM_PIXELS
 
     def close(self) -> None:
         if self.engine is not None:

@@ -43,8 +43,11 @@ class Settings(BaseSettings):
     io_binding: bool = Field(
         False, description="run the graphs through onnxruntime IO binding (OrtValues on the first provider's device)"
     )
-    enable_cpu_mem_arena: bool = Field(
-        True, description="onnxruntime's CPU arena: faster small calls, but it keeps the largest call's peak (warm-up included)"
+    enable_cpu_mem_arena: bool | None = Field(
+        None,
+        description="onnxruntime's CPU arena: faster small calls, but it keeps the largest call's peak (warm-up included). "
+        "Unset: on for models smaller than the official input size (256 x 704), off from there up, where the arena held "
+        "6.9 GiB after warm-up at batch 8 against 0.66 GiB without, for a frame time within 5 % (docs/deploy.md)",
     )
     arena_extend_strategy: str = Field(
         "next_power_of_two", description="CPU arena growth: next_power_of_two (onnxruntime's default) or same_as_requested"

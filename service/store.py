@@ -21,6 +21,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import json
+import secrets
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -129,40 +130,61 @@ class LocalHistoryStore(HistoryStore):
 
 # ----------------------------------------------------------------------------- Redis / Valkey
 
-# One atomic step per commit (a Lua script runs alone on the server): check the version,
-# write the new frames, delete the dropped ones, refresh every TTL, replace the metadata.
-# KEYS: meta, then the new frames' keys, the dropped ones', the kept ones'.
-# ARGV: expected version (-1: unconditional), ttl ms, #new, #dropped, #kept, the new blobs,
-#       then the metadata as field, value pairs.
+# One commit is one round trip: a pipeline of plain SETs of the new frames' blobs (each
+# under a key with a fresh token, so a writer that loses never overwrites anything a
+# reader can see) and this script, which runs alone on the server: check the version,
+# keep or delete the stored frames, refresh the TTLs, replace the metadata; on a lost
+# race it deletes the blobs just written. Blobs go through SET, not through the
+# script's arguments: copying a 256 KiB argument into Lua and out again cost 0.8 ms.
+# KEYS: meta, then the new blobs' keys. ARGV: expected version (-1: unconditional),
+# ttl ms, the frames as JSON [[timestamp, new key or ""], ...] (oldest first), then the
+# metadata as field, value pairs.
 _COMMIT = """
 local current = tonumber(redis.call('HGET', KEYS[1], 'version') or '0')
 local expected = tonumber(ARGV[1])
-if expected >= 0 and current ~= expected then return {0, current} end
-local ttl = tonumber(ARGV[2])
-local n_new, n_del, n_keep = tonumber(ARGV[3]), tonumber(ARGV[4]), tonumber(ARGV[5])
-for i = 1, n_new do redis.call('SET', KEYS[1 + i], ARGV[5 + i], 'PX', ttl) end
-for i = 1, n_del do redis.call('DEL', KEYS[1 + n_new + i]) end
-for i = 1, n_keep do redis.call('PEXPIRE', KEYS[1 + n_new + n_del + i], ttl) end
-redis.call('DEL', KEYS[1])
-local at = 6 + n_new
-while at < #ARGV do
-  redis.call('HSET', KEYS[1], ARGV[at], ARGV[at + 1])
-  at = at + 2
+if expected >= 0 and current ~= expected then
+  for i = 2, #KEYS do redis.call('DEL', KEYS[i]) end
+  return {0, current}
 end
-redis.call('HSET', KEYS[1], 'version', current + 1)
+local ttl = tonumber(ARGV[2])
+local old = {}
+local stored = redis.call('HGET', KEYS[1], 'frames')
+if stored then
+  for _, f in ipairs(cjson.decode(stored)) do old[f[1]] = f[2] end
+end
+local frames, keep = {}, {}
+for i, f in ipairs(cjson.decode(ARGV[3])) do
+  local key = f[2]
+  if key == '' then key = old[f[1]] end
+  if not key then return redis.error_reply('the stored history lacks frame ' .. f[1]) end
+  keep[key] = true
+  redis.call('PEXPIRE', key, ttl)
+  frames[i] = {f[1], key}
+end
+for _, key in pairs(old) do
+  if not keep[key] then redis.call('DEL', key) end
+end
+redis.call('DEL', KEYS[1])
+for at = 4, #ARGV - 1, 2 do redis.call('HSET', KEYS[1], ARGV[at], ARGV[at + 1]) end
+redis.call('HSET', KEYS[1], 'frames', cjson.encode(frames), 'version', current + 1)
 redis.call('PEXPIRE', KEYS[1], ttl)
 return {1, current + 1}
 """
 
 
-def frame_key(prefix: str, timestamp: float) -> str:
-    return f"{prefix}:f:{timestamp!r}"
+def frame_key(prefix: str, timestamp: float, token: str) -> str:
+    return f"{prefix}:f:{timestamp!r}:{token}"
+
+
+def stored_frames(meta: dict[str, str]) -> list[tuple[str, str]]:
+    """The (timestamp, key) pairs the metadata lists, oldest first (Lua's cjson writes an empty list as {})."""
+    frames = json.loads(meta.get("frames") or "[]")
+    return [(t, k) for t, k in frames] if isinstance(frames, list) else []
 
 
 def encode_meta(history: History) -> dict[str, str]:
-    """The metadata fields of a session (everything but the frame blobs)."""
+    """The metadata fields of a session (everything but the frame blobs and their keys)."""
     return {
-        "timestamps": json.dumps([e.timestamp for e in history.entries]),
         "frames_seen": str(history.frames_seen),
         "resets": str(history.resets),
         "dropped": json.dumps(list(history.dropped)),
@@ -171,7 +193,7 @@ def encode_meta(history: History) -> dict[str, str]:
 
 
 def decode_history(meta: dict[str, str], blobs: list[bytes | None]) -> History:
-    """The inverse of :func:`encode_meta` plus the frames' blobs (in meta's timestamp order)."""
+    """The inverse of :func:`encode_meta` plus the frames' blobs (in :func:`stored_frames` order)."""
     from service.schemas import FrameResult
 
     if any(b is None for b in blobs):
@@ -188,12 +210,18 @@ def decode_history(meta: dict[str, str], blobs: list[bytes | None]) -> History:
 
 
 class RedisHistoryStore(HistoryStore):
-    """Redis or Valkey (``redis://host:port/db``) through redis-py's asyncio client (hiredis parser).
+    """Redis or Valkey (``redis://host:port/db``) through redis-py (hiredis parser).
 
-    Keys: ``resworld:<model hash>:<session id>:meta`` (a hash: version, counters, the
-    cached frames' timestamps, dropped counts, the replay window) and
-    ``...:f:<timestamp>`` (one frame's blob). Every key has the session TTL, refreshed by
-    each commit, so the store forgets idle sessions by itself.
+    Commands run on redis-py's blocking client, one worker thread hop per call
+    (``asyncio.to_thread``), not on its asyncio client: writing a 256 KiB frame blob
+    through the asyncio client took 0.82 ms (its transport drains the write over several
+    loop iterations), through the blocking one 0.17 ms, measured side by side on
+    loopback; the difference is 3 % of a tiny frame, more than half the write-through budget.
+
+    Keys: ``resworld:<model hash>:{<session id>}:meta`` (a hash: version, counters, the
+    cached frames' timestamps and keys, dropped counts, the replay window) and
+    ``...:f:<timestamp>:<token>`` (one frame's blob). Every key has the session TTL,
+    refreshed by each commit, so the store forgets idle sessions by itself.
 
     Args:
         url: ``redis://`` or ``rediss://`` URL.
@@ -206,71 +234,91 @@ class RedisHistoryStore(HistoryStore):
     shared = True
 
     def __init__(self, url: str, model_hash: str, ttl_s: float, timeout_s: float = 0.5):
-        import redis.asyncio as aioredis
+        import redis
 
         self.url = url
         self.ttl_ms = max(1, int(ttl_s * 1000))
         self.prefix = f"resworld:{model_hash}"
-        self._errors = (aioredis.RedisError, OSError, asyncio.TimeoutError)
-        self._client = aioredis.from_url(
+        self._errors = (redis.RedisError, OSError)
+        self._client = redis.Redis.from_url(
             url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s, retry_on_timeout=False, health_check_interval=0
         )
-        self._commit = self._client.register_script(_COMMIT)
+        self._commit_sha: str | None = None  # loaded on first use (a store that is down must not fail start-up)
 
     def _key(self, session_id: str) -> str:
         # {session id} is a Redis Cluster hash tag: all of a session's keys share one slot
         return f"{self.prefix}:{{{session_id}}}"
 
-    async def _call(self, what: str, coro: Any) -> Any:
+    async def _call(self, what: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
         try:
-            return await coro
+            return await asyncio.to_thread(fn, *args, **kwargs)
         except self._errors as exc:
             raise StoreError(f"store {what} failed: {type(exc).__name__}: {exc}") from None
 
     async def ping(self) -> None:
-        await self._call("ping", self._client.ping())
+        await self._call("ping", self._client.ping)
 
     async def version(self, session_id: str) -> int | None:
-        value = await self._call("read", self._client.hget(self._key(session_id) + ":meta", "version"))
+        value = await self._call("read", self._client.hget, self._key(session_id) + ":meta", "version")
         return None if value is None else int(value)
 
     async def load(self, session_id: str) -> Stored | None:
         key = self._key(session_id)
-        raw = await self._call("read", self._client.hgetall(key + ":meta"))
+        raw = await self._call("read", self._client.hgetall, key + ":meta")
         if not raw:
             return None
         meta = {k.decode(): v.decode() for k, v in raw.items()}
-        stamps = json.loads(meta["timestamps"])
-        blobs = await self._call("read", self._client.mget([frame_key(key, t) for t in stamps])) if stamps else []
+        keys = [k for _, k in stored_frames(meta)]
+        blobs = await self._call("read", self._client.mget, keys) if keys else []
         return Stored(decode_history(meta, blobs), int(meta["version"]))
 
     async def commit(self, session_id: str, expected: int | None, old: History, new: History) -> int:
         key = self._key(session_id)
         before = {e.timestamp for e in old.entries} if expected is not None else set()
-        after = {e.timestamp for e in new.entries}
-        fresh = [e for e in new.entries if e.timestamp not in before]
-        dropped = [frame_key(key, t) for t in sorted(before - after)]
-        kept = [frame_key(key, e.timestamp) for e in new.entries if e.timestamp in before]
-        meta = encode_meta(new)
-        keys = [key + ":meta", *(frame_key(key, e.timestamp) for e in fresh), *dropped, *kept]
-        args: list[Any] = [-1 if expected is None else expected, self.ttl_ms, len(fresh), len(dropped), len(kept)]
-        args += [e.to_bytes() for e in fresh]
-        for field, value in meta.items():
+        token = secrets.token_hex(4)
+        fresh = {e.timestamp: (frame_key(key, e.timestamp, token), e) for e in new.entries if e.timestamp not in before}
+        frames = [[repr(e.timestamp), fresh[e.timestamp][0] if e.timestamp in fresh else ""] for e in new.entries]
+        args: list[Any] = [-1 if expected is None else expected, self.ttl_ms, json.dumps(frames)]
+        for field, value in encode_meta(new).items():
             args += [field, value]
-        ok, version = await self._call("commit", self._commit(keys=keys, args=args))
+        keys = [key + ":meta", *(k for k, _ in fresh.values())]
+        blobs = [(k, e.to_bytes()) for k, e in fresh.values()]
+        ok, version = await self._call("commit", self._run_commit, blobs, keys, args)
         if not ok:
             raise StoreConflict(session_id, -1 if expected is None else expected, int(version))
         return int(version)
 
+    def _run_commit(self, blobs: list[tuple[str, bytes]], keys: list[str], args: list[Any]) -> list[int]:
+        """One round trip (worker thread): the blobs' SETs and the commit script in one pipeline."""
+        import redis
+
+        for attempt in (0, 1):
+            if self._commit_sha is None:
+                self._commit_sha = self._client.script_load(_COMMIT)
+            pipe = self._client.pipeline(transaction=False)
+            for k, blob in blobs:
+                pipe.set(k, blob, px=self.ttl_ms)
+            pipe.execute_command("EVALSHA", self._commit_sha, len(keys), *keys, *args)
+            results = pipe.execute(raise_on_error=False)
+            outcome = results[-1]
+            if isinstance(outcome, redis.exceptions.NoScriptError) and attempt == 0:
+                self._commit_sha = None  # the store restarted (scripts are not persisted): load it again
+                continue
+            for r in results:
+                if isinstance(r, Exception):
+                    raise r
+            return outcome
+        raise AssertionError("unreachable")
+
     async def delete(self, session_id: str) -> bool:
         key = self._key(session_id)
-        raw = await self._call("read", self._client.hget(key + ":meta", "timestamps"))
-        stamps = json.loads(raw) if raw else []
-        removed = await self._call("delete", self._client.delete(key + ":meta", *(frame_key(key, t) for t in stamps)))
+        raw = await self._call("read", self._client.hget, key + ":meta", "frames")
+        keys = [k for _, k in stored_frames({"frames": raw.decode()})] if raw else []
+        removed = await self._call("delete", self._client.delete, key + ":meta", *keys)
         return bool(removed)
 
     async def close(self) -> None:
-        await self._client.aclose()
+        await asyncio.to_thread(self._client.close)
 
 
 def open_store(url: str | None, model_hash: str, ttl_s: float, timeout_s: float) -> HistoryStore:

@@ -65,7 +65,7 @@ def test_section_contents(smoke_run):
     assert memory["warp"]["cached_bytes_per_frame"] > 0 and memory["project"]["cached_bytes_per_frame"] > 0
     assert [r["sessions"] for r in memory["warp"]["rss"]] == doc["sections"]["memory"]["counts"]
     warm = s["memory"]["after_warmup"]
-    assert {(r["temporal_mode"], r["max_batch_size"], r["arena"]) for r in warm} >= {("warp", 8, "arena off"), ("project", 1, "arena on (default)")}
+    assert {(r["temporal_mode"], r["max_batch_size"], r["arena"]) for r in warm} >= {("warp", 8, "arena off"), ("project", 1, "arena on")}
     assert all(r["rss_after_warmup_bytes"] > 0 for r in warm)
     best = s["torch_best"]["configs"]["tiny"]
     eager = [r for r in best["rows"] if not r["compile"]]

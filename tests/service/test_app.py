@@ -510,6 +510,22 @@ def test_runtime_settings_reach_every_onnxruntime_session(warp_model, client_fac
         assert so.get_session_config_entry("session.intra_op.allow_spinning") == ("1" if allow_spinning else "0")
 
 
+@pytest.mark.parametrize("setting", [None, True, False])
+def test_cpu_arena_defaults_by_model_size_and_the_setting_wins(warp_model, client_factory, setting):
+    """Unset: on for tiny-size inputs, off from the official 256 x 704 up; an explicit setting wins."""
+    from dataclasses import replace
+
+    from service.planner import PlanService
+
+    client = client_factory(warp_model.model_dir, enable_cpu_mem_arena=setting)
+    service = client.app.state.service
+    assert service.cpu_mem_arena() is (True if setting is None else setting)
+    for session in service.engine.runtime.sessions.values():
+        assert session.get_session_options().enable_cpu_mem_arena is service.cpu_mem_arena()
+    official_size = replace(warp_model.manifest, image_height=256, image_width=704)
+    assert PlanService(service.settings, official_size).cpu_mem_arena() is (False if setting is None else setting)
+
+
 # --------------------------------------------------------------------------- bounds and finiteness
 
 
