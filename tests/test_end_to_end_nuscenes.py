@@ -33,7 +33,7 @@ def released_small_config():
 
 
 def test_released_checkpoint_plans_through_the_service_as_offline(tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
     from export.exporter import export_model
     from model.checkpoint import load_checkpoint
     from model.config import get_config

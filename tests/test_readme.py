@@ -41,7 +41,7 @@ def first_request_steps(text: str) -> list[tuple[str, str]]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory) -> Iterator[ServerProcess]:
-    pytest.importorskip("torch")
+    import torch  # noqa: F401  (the export needs it; a missing torch fails, not skips)
     from export.exporter import export_model
     from model.config import get_config
 

@@ -10,7 +10,7 @@ from export import specs
 
 @pytest.fixture(scope="module")
 def residual_export(tmp_path_factory):
-    torch = pytest.importorskip("torch")
+    import torch
     from export.exporter import export_model
     from model.config import get_config
     from model.network import ResWorld
@@ -28,7 +28,7 @@ def residual_export(tmp_path_factory):
 
 
 def test_residual_head_matches_pytorch(residual_export):
-    torch = pytest.importorskip("torch")
+    import torch
     import onnxruntime as ort
 
     cfg, model, out, manifest = residual_export
