@@ -31,7 +31,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY resworld resworld
 COPY service service
-COPY export/__init__.py export/manifest.py export/runtime.py export/custom_ops.py export/
+COPY export/__init__.py export/manifest.py export/runtime.py export/device.py export/custom_ops.py export/
 COPY model/__init__.py model/config.py model/
 RUN pip install --no-cache-dir '.[serve]' \
  && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \

@@ -20,6 +20,10 @@ as the released code does at a scene start.
 :class:`CachedFrame` is the one cached-entry type: what a session keeps per frame in
 memory, and (``to_bytes`` / ``from_bytes``, lossless) what an external history store
 holds.
+
+The glue between the stages (take a batch item, stack histories, check finiteness)
+goes through ``export.device``: numpy by default, and with IO binding the same
+operations on the model's device, where the cached features then stay.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from typing import Callable, ClassVar, Sequence
 
 import numpy as np
 
+from export.device import Array, DeviceArrays, HostArrays, array_nbytes, array_shape, arrays_for, to_host
 from export.runtime import ModelRuntime
 from resworld.geometry import can_bus_matrix, can_bus_row, cameras_to_current, relative_pose
 from service.errors import InternalError, Timeout, Unavailable
@@ -66,7 +71,9 @@ class CachedFrame:
     timestamp: float
     ego_to_global: np.ndarray  # (4, 4) float64
     can_bus_row: np.ndarray  # (18,) float64
-    features: np.ndarray  # warp: bev (E, Hb, Wb); project: frustum (N, C, D, Wf); float32, owned
+    # warp: bev (E, Hb, Wb); project: frustum (N, C, D, Wf); float32, owned. A numpy array, or
+    # with IO binding an OrtValue on the model's device (export.device)
+    features: Array
     intrinsics: np.ndarray | None = None  # project mode only: (N, 3, 3)
     cam_to_ego: np.ndarray | None = None  # (N, 4, 4)
     post_rot: np.ndarray | None = None  # (N, 3, 3)
@@ -74,11 +81,15 @@ class CachedFrame:
 
     @property
     def nbytes(self) -> int:
+        """Bytes held, host and device together."""
         arrays = (self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran)
-        return int(sum(a.nbytes for a in arrays if a is not None))
+        return int(sum(array_nbytes(a) for a in arrays if a is not None))
 
     def arrays(self) -> tuple[np.ndarray | None, ...]:
-        return (self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran)
+        """Every array as numpy (device features are copied to the host)."""
+        return tuple(None if a is None else to_host(a) for a in (
+            self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran,
+        ))  # fmt: skip
 
     ARRAY_FIELDS: ClassVar[tuple[str, ...]] = (
         "ego_to_global", "can_bus_row", "features", "intrinsics", "cam_to_ego", "post_rot", "post_tran",
@@ -87,7 +98,7 @@ class CachedFrame:
 
     def to_bytes(self) -> bytes:
         """Lossless: a JSON header (timestamp, each array's dtype and shape) then the raw arrays."""
-        arrays = [(name, getattr(self, name)) for name in self.ARRAY_FIELDS]
+        arrays = list(zip(self.ARRAY_FIELDS, self.arrays()))
         header = {
             "timestamp": self.timestamp,
             "arrays": [None if a is None else [name, a.dtype.str, list(a.shape)] for name, a in arrays],
@@ -146,6 +157,9 @@ class PlanOutput:
     # (Hb, Wb) float32 per-cell L2 norm over channels of the head's slot-0 BEV (warp: the new
     # frame's bev; project: bev[b, 0]); only for a job with want_heatmap
     heatmap: np.ndarray | None = None
+    # whether cached.features is finite, measured where it lives (device features are not
+    # copied back to check them); a numpy cached.features is checked as it is now
+    features_finite: bool = True
 
     def non_finite(self) -> str | None:
         """The first output that holds a NaN or infinity (``None`` when all are finite).
@@ -153,14 +167,12 @@ class PlanOutput:
         Checked before a frame is committed: a non-finite cached feature would poison
         every later plan of its session.
         """
-        named = (
-            ("final_trajectory", self.final_trajectory),
-            ("prior_trajectory", self.prior_trajectory),
-            ("cached features (the frame's bev or frustum)", self.cached.features),
-        )
-        for name, array in named:
+        for name, array in (("final_trajectory", self.final_trajectory), ("prior_trajectory", self.prior_trajectory)):
             if not np.isfinite(array).all():
                 return name
+        features = self.cached.features
+        if not (np.isfinite(features).all() if isinstance(features, np.ndarray) else self.features_finite):
+            return "cached features (the frame's bev or frustum)"
         return None
 
 
@@ -190,10 +202,11 @@ class NewFrames:
     cam_to_ego: np.ndarray  # (B, N, 4, 4)
     post_rot: np.ndarray  # (B, N, 3, 3)
     post_tran: np.ndarray  # (B, N, 3)
-    frustum: np.ndarray  # (B, N, C, D, Wf)
+    frustum: Array  # (B, N, C, D, Wf)
 
 
-RunGraph = Callable[..., dict[str, np.ndarray]]
+RunGraph = Callable[..., dict[str, Array]]
+Arrays = HostArrays | DeviceArrays
 
 
 class WarpMode:
@@ -202,8 +215,8 @@ class WarpMode:
 
     name = "warp"
 
-    def head_bev(self, run: RunGraph, jobs: Sequence[PlanJob], new: NewFrames) -> tuple[np.ndarray, np.ndarray]:
-        """(the head's BEV input (B, T, E, Hb, Wb), the per-frame features to cache (B, ...))."""
+    def head_bev(self, run: RunGraph, ops: Arrays, jobs: Sequence[PlanJob], new: NewFrames) -> tuple[Array, Array, list[Array]]:
+        """(the head's BEV input (B, T, E, Hb, Wb), the batch of new features (B, ...), each job's own)."""
         bev = run(
             "bev_stage",
             frustum=new.frustum,
@@ -212,11 +225,12 @@ class WarpMode:
             post_rot=new.post_rot,
             post_tran=new.post_tran,
         )["bev"]  # (B, E, Hb, Wb)
-        stacked = np.stack([np.stack([bev[b]] + [h.features if h else bev[b] for h in job.history]) for b, job in enumerate(jobs)])
-        return stacked, bev
+        own = [ops.take(bev, b) for b in range(len(jobs))]
+        slots = [x for b, job in enumerate(jobs) for x in [own[b]] + [h.features if h else own[b] for h in job.history]]
+        return ops.stack(slots, (len(jobs), len(jobs[0].history) + 1)), bev, own
 
-    def cached(self, frame: FrameInput, features: np.ndarray) -> CachedFrame:
-        return CachedFrame(frame.timestamp, frame.ego_to_global, frame.can_bus_row, features.copy())
+    def cached(self, frame: FrameInput, features: Array) -> CachedFrame:
+        return CachedFrame(frame.timestamp, frame.ego_to_global, frame.can_bus_row, features)
 
 
 class ProjectMode:
@@ -225,13 +239,14 @@ class ProjectMode:
 
     name = "project"
 
-    def head_bev(self, run: RunGraph, jobs: Sequence[PlanJob], new: NewFrames) -> tuple[np.ndarray, np.ndarray]:
+    def head_bev(self, run: RunGraph, ops: Arrays, jobs: Sequence[PlanJob], new: NewFrames) -> tuple[Array, Array, list[Array]]:
         # slot 0 and every stand-in use the new frame; the rest their cached frustum + calibration
+        own = [ops.take(new.frustum, b) for b in range(len(jobs))]
         fr, intr, c2t, prot, ptran = [], [], [], [], []
         for b, job in enumerate(jobs):
             e_t = job.frame.ego_to_global
             for h in [None, *job.history]:
-                fr.append(new.frustum[b] if h is None else h.features)
+                fr.append(own[b] if h is None else h.features)
                 intr.append(new.intrinsics[b] if h is None else h.intrinsics)
                 prot.append(new.post_rot[b] if h is None else h.post_rot)
                 ptran.append(new.post_tran[b] if h is None else h.post_tran)
@@ -239,20 +254,20 @@ class ProjectMode:
                 c2t.append(cameras_to_current(e_t, e_f, cams))  # (N, 4, 4) float64
         bev = run(
             "bev_stage",
-            frustum=np.stack(fr),
+            frustum=ops.stack(fr, (len(fr),)),
             intrinsics=np.stack(intr),
             cam_to_target=np.stack(c2t),
             post_rot=np.stack(prot),
             post_tran=np.stack(ptran),
         )["bev"]  # (B * T, E, Hb, Wb)
-        return bev.reshape(len(jobs), -1, *bev.shape[1:]), new.frustum
+        return ops.reshape(bev, (len(jobs), len(fr) // len(jobs), *array_shape(bev)[1:])), new.frustum, own
 
-    def cached(self, frame: FrameInput, features: np.ndarray) -> CachedFrame:
+    def cached(self, frame: FrameInput, features: Array) -> CachedFrame:
         return CachedFrame(
             frame.timestamp,
             frame.ego_to_global,
             frame.can_bus_row,
-            features.copy(),  # own the memory: a view would pin the whole batch
+            features,
             intrinsics=frame.intrinsics,
             cam_to_ego=frame.cam_to_ego,
             post_rot=frame.post_rot,
@@ -299,6 +314,8 @@ class Engine:
             name: {t.name: np.dtype(t.dtype) for t in graph.inputs} for name, graph in self.manifest.graphs.items()
         }
         self._head_warps = "frame_to_current" in runtime.input_names("head")
+        # numpy glue, or with IO binding the same glue on the device (cached features stay there)
+        self.arrays = arrays_for(runtime.options)
         self._wrap_yaw = bool(self.manifest.config.get("can_bus_wrap_yaw", True))
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
         self._thread: threading.Thread | None = None
@@ -375,9 +392,15 @@ class Engine:
 
     # ------------------------------------------------------------------ the stages
 
-    def _run(self, graph: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+    def _run(self, graph: str, **feeds: Array) -> dict[str, Array]:
         dtypes = self._dtypes[graph]
-        cast = {k: np.ascontiguousarray(v, dtype=dtypes.get(k, v.dtype)) for k, v in feeds.items() if k in dtypes}
+        cast = {
+            k: v if not isinstance(v, np.ndarray) else np.ascontiguousarray(v, dtype=dtypes.get(k, v.dtype))
+            for k, v in feeds.items()
+            if k in dtypes
+        }
+        if self.arrays.on_device:
+            return self.runtime.run_values(graph, **cast)
         return self.runtime.run(graph, **cast)
 
     def run_batch(self, jobs: Sequence[PlanJob]) -> list[PlanOutput]:
@@ -402,7 +425,8 @@ class Engine:
         t_image = time.perf_counter()
 
         new = NewFrames(frames, intrinsics, cam_to_ego, post_rot, post_tran, frustum)
-        bev, cached_features = self.mode.head_bev(self._run, jobs, new)  # (B, T, E, Hb, Wb), (B, ...)
+        bev, new_features, own = self.mode.head_bev(self._run, self.arrays, jobs, new)  # (B, T, E, Hb, Wb), (B, ...), B x (...)
+        finite = self.arrays.finite_rows(new_features)  # (B,) bool
         poses = [[j.frame.ego_to_global] + [h.ego_to_global if h else j.frame.ego_to_global for h in j.history] for j in jobs]
         t_bev = time.perf_counter()
 
@@ -418,15 +442,16 @@ class Engine:
         feeds = {"bev": bev, "can_bus": can_bus, "command": np.array([f.command for f in frames], dtype=np.int64)}
         if self._head_warps:
             feeds["frame_to_current"] = np.stack([relative_pose(p[0], np.stack(p)) for p in poses])  # (B, T, 4, 4)
-        head = self._run("head", **feeds)
+        head = {name: to_host(v) for name, v in self._run("head", **feeds).items()}
         t_head = time.perf_counter()
+        watched = to_host(bev) if any(j.want_heatmap for j in jobs) else None
 
         stats = BatchStats(len(jobs), t_image - start, t_bev - t_image, t_head - t_bev)
         if self.on_batch is not None:
             self.on_batch(stats)
         outputs = []
         for b, job in enumerate(jobs):
-            cached = self.mode.cached(job.frame, cached_features[b])
+            cached = self.mode.cached(job.frame, own[b])
             outputs.append(
                 PlanOutput(
                     prior_trajectory=np.asarray(head["prior_trajectory"][b], dtype=np.float64),
@@ -437,7 +462,8 @@ class Engine:
                     bev_ms=stats.bev_s * 1e3,
                     head_ms=stats.head_s * 1e3,
                     batch_size=len(jobs),
-                    heatmap=np.sqrt(np.square(bev[b, 0], dtype=np.float32).sum(axis=0)) if job.want_heatmap else None,
+                    heatmap=np.sqrt(np.square(watched[b, 0], dtype=np.float32).sum(axis=0)) if job.want_heatmap else None,
+                    features_finite=bool(finite[b]),
                 )
             )
         return outputs

@@ -13,6 +13,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 FIRST_PARTY = ("resworld", "service", "export", "model", "clients", "bench")
 TRAINING_ONLY = ("torch", "torchvision", "onnx", "onnxscript", "safetensors", "matplotlib", "tqdm")
+# modules the CPU runtime image leaves out on purpose: they need the serve-gpu extra (onnx), and
+# only io_binding (a device provider) reaches them
+GPU_ONLY = ("export.device_graphs",)
 
 
 def _stages() -> dict[str, list[str]]:
@@ -99,6 +102,9 @@ def test_runtime_stage_copies_every_module_the_service_imports():
                 continue
             # `from export import custom_ops` names a module, `from export.manifest import X` a name in one
             candidates = [imported, imported.rsplit(".", 1)[0]]
+            if any(c in GPU_ONLY for c in candidates):
+                assert imported not in copied
+                continue
             assert any(c in copied for c in candidates), f"{path.relative_to(ROOT)} imports {imported}, which the runtime image lacks"
 
 

@@ -103,7 +103,84 @@ def test_the_engine_plans_the_same_through_io_binding(export_tiny, mode):
     for a, b in zip(*outputs):
         assert np.array_equal(a.final_trajectory, b.final_trajectory)
         assert np.array_equal(a.prior_trajectory, b.prior_trajectory)
-        assert np.array_equal(a.cached.features, b.cached.features)
+        # the bound engine keeps the new frame's features on the device, not in numpy
+        assert isinstance(a.cached.features, np.ndarray) and isinstance(b.cached.features, ort.OrtValue)
+        assert np.array_equal(a.cached.features, b.cached.features.numpy())
+        assert a.cached.nbytes == b.cached.nbytes and a.cached.to_bytes() == b.cached.to_bytes()
+
+
+@pytest.mark.parametrize("mode", ["warp", "project"])
+def test_a_stream_with_device_history_plans_as_the_host_path(export_tiny, mode):
+    """Frames one after another, each planned with the history the engine cached before:
+    on the device (OrtValues) against numpy, and with a frame loaded back from a store's
+    bytes (numpy) mixed into the device history."""
+    from bench.stateful import frame_input
+    from bench.workload import build_workload
+    from service.engine import CachedFrame, Engine, PlanJob
+
+    exp = export_tiny(mode, "gridsample")
+    plain = Engine(load_model(exp.model_dir, RuntimeOptions(intra_op_threads=1)), max_batch_size=2)
+    bound = Engine(load_model(exp.model_dir, RuntimeOptions(intra_op_threads=1, io_binding=True)), max_batch_size=2)
+    work = build_workload(exp.cfg, plain.runtime.run, seed=2)
+    t = work.num_frames
+    spacing = exp.cfg.history_spacing_s
+    host_history: list = [None] * (t - 1)
+    device_history: list = [None] * (t - 1)
+    for step, f in enumerate(range(t - 1, -1, -1)):  # oldest first
+        frame = frame_input(work, f, -f * spacing)
+        a = plain.run_batch([PlanJob(frame, list(host_history))])[0]
+        b = bound.run_batch([PlanJob(frame, list(device_history))])[0]
+        assert np.array_equal(a.final_trajectory, b.final_trajectory) and np.array_equal(a.prior_trajectory, b.prior_trajectory)
+        assert a.non_finite() is None and b.non_finite() is None
+        host_history = [a.cached] + host_history[:-1]
+        # every second frame as a replica that loaded it from the history store would hold it
+        cached = CachedFrame.from_bytes(b.cached.to_bytes()) if step % 2 else b.cached
+        device_history = [cached] + device_history[:-1]
+    assert any(isinstance(h.features, ort.OrtValue) for h in device_history if h)
+
+
+def test_device_operations_match_numpy():
+    from export.device import DeviceArrays, HostArrays
+
+    rng = np.random.default_rng(0)
+    batch = rng.standard_normal((3, 4, 5, 6)).astype(np.float32)
+    host, device = HostArrays(), DeviceArrays(RuntimeOptions(intra_op_threads=1, io_binding=True))
+    on_device = device.put(batch)
+    items_h = [host.take(batch, i) for i in (2, 0, 1, 1)]
+    items_d = [device.take(on_device, i) for i in (2, 0, 1, 1)]
+    assert all(np.array_equal(h, d.numpy()) for h, d in zip(items_h, items_d))
+    mixed = items_d[:2] + items_h[2:]  # numpy items are copied to the device on use
+    assert np.array_equal(host.stack(items_h, (2, 2)), device.stack(mixed, (2, 2)).numpy())
+    assert np.array_equal(host.reshape(batch, (3, 4, 30)), device.reshape(on_device, (3, 4, 30)).numpy())
+    bad = batch.copy()
+    bad[0, 1, 2, 3], bad[2, 0, 0, 0] = np.inf, np.nan
+    expected = [False, True, False]
+    assert host.finite_rows(bad).tolist() == expected == device.finite_rows(device.put(bad)).tolist()
+    assert device.finite_rows(device.put(np.full((2, 3), 3e38, np.float32))).tolist() == [True, True]
+
+
+def test_a_non_finite_device_feature_is_caught_without_copying_it_back(export_tiny, monkeypatch):
+    from bench.stateful import frame_input
+    from bench.workload import build_workload
+    from export.device import DeviceArrays
+    from service.engine import Engine, PlanJob
+
+    exp = export_tiny("warp", "gridsample")
+    engine = Engine(load_model(exp.model_dir, RuntimeOptions(intra_op_threads=1, io_binding=True)), max_batch_size=2)
+    work = build_workload(exp.cfg, engine.runtime.run, seed=2)
+    real = DeviceArrays.finite_rows
+
+    def poisoned(self, batch):  # the new frames' features as if the second one overflowed
+        host = batch.numpy().copy()
+        host[1].flat[0] = np.inf
+        return real(self, self.put(host))
+
+    monkeypatch.setattr(DeviceArrays, "finite_rows", poisoned)
+    frame = frame_input(work, 0, 0.0)
+    jobs = [PlanJob(frame, [None] * (work.num_frames - 1)) for _ in range(2)]
+    ok, bad = engine.run_batch(jobs)
+    assert ok.non_finite() is None
+    assert bad.non_finite() == "cached features (the frame's bev or frustum)"
 
 
 def test_service_settings_carry_the_runtime_fields_and_refuse_bad_ones(tmp_path):

@@ -11,12 +11,15 @@ import random
 
 import msgpack
 import numpy as np
+import pytest
 
 from tests.service.conftest import assert_matches_offline, frame_json, frame_msgpack
 
 
-def test_http_stream_equals_offline(any_model, references, client_factory):
-    client = client_factory(any_model.model_dir)
+@pytest.mark.parametrize("io_binding", [False, True], ids=["host", "device-history"])
+def test_http_stream_equals_offline(any_model, references, client_factory, io_binding):
+    # io_binding: the graphs run through IO binding and the sessions' history stays in OrtValues
+    client = client_factory(any_model.model_dir, io_binding=io_binding)
     for name, ref in references.items():
         for i, f in enumerate(ref.frames):
             body = {"frames": [frame_json(f, any_model.cameras, session_id=f"http-{name}")], "all_modes": True}
