@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import resource
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +88,28 @@ def load_average() -> list[float] | None:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:
         return None
+
+
+def cpu_seconds() -> tuple[float, float] | None:
+    """(CPU seconds the whole machine has been busy, CPU seconds of this process and its reaped
+    children) now; the difference of two readings is what other processes used in between."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    except OSError:
+        return None
+    ticks = [int(x) for x in fields]
+    busy = sum(ticks) - ticks[3] - (ticks[4] if len(ticks) > 4 else 0)  # all but idle and iowait
+    own = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return busy / os.sysconf("SC_CLK_TCK"), sum(u.ru_utime + u.ru_stime for u in own)
+
+
+def foreign_cpu_share(start: tuple[float, float] | None, end: tuple[float, float] | None, wall_s: float, cpus: int) -> float | None:
+    """The share of the machine's CPU time between two :func:`cpu_seconds` readings that went to
+    processes outside this run (its servers, children and quantiser included in the run)."""
+    if start is None or end is None or wall_s <= 0:
+        return None
+    foreign = (end[0] - start[0]) - (end[1] - start[1])
+    return max(0.0, foreign) / (wall_s * max(1, cpus))
 
 
 def describe(threads: int) -> dict[str, Any]:

@@ -272,7 +272,9 @@ def _machine_lines(m: dict[str, Any]) -> list[str]:
         f"| versions | onnxruntime {v.get('onnxruntime')}, torch {v.get('torch')}, onnx {v.get('onnx')}, numpy {v.get('numpy')}, python {v.get('python')} |",
         f"| platform | {m.get('platform')} |",
     ]
-    lines.insert(-2, f"| load average at end | {m.get('load_average_at_end')} |")
+    lines.insert(-2, f"| load average at end | {m.get('load_average_at_end')} (the run's own servers and clients included) |")
+    if m.get("foreign_cpu_share") is not None:
+        lines.insert(-2, f"| CPU time used outside the run | {100 * m['foreign_cpu_share']:.1f} % of the machine's during the run |")
     busy = busy_text(m)
     if busy:
         lines += ["", busy]
@@ -280,8 +282,21 @@ def _machine_lines(m: dict[str, Any]) -> list[str]:
 
 
 def busy_text(m: dict[str, Any]) -> str | None:
-    """A warning when the 1-minute load before or after the run exceeds half the usable CPUs (None: quiet)."""
+    """A warning when the machine was shared (None: quiet).
+
+    The judge is the share of the CPU time during the run that went to processes outside
+    it (``foreign_cpu_share``; over 10 % is busy); the load average counts the run's own
+    servers and clients too, so it only decides for runs without that measurement: the
+    1-minute load before or after the run above half the usable CPUs.
+    """
     cores = m.get("usable_cpus") or 1
+    foreign = m.get("foreign_cpu_share")
+    if foreign is not None:
+        if foreign <= FOREIGN_CPU_BUSY:
+            return None
+        return (f"**The machine was not quiet**: {100 * foreign:.0f} % of its CPU time during the run went to processes "
+                "outside the benchmark, so absolute times are inflated and noisy, and thread scaling (especially "
+                "PyTorch's OpenMP) suffers most. Compare ratios and their intervals, not milliseconds.")
     loads = {when: m.get(f"load_average_at_{when}") for when in ("start", "end")}
     busy = [f"{load[0]} at its {when}" for when, load in loads.items() if load and load[0] > 0.5 * cores]
     if not busy:
@@ -290,6 +305,8 @@ def busy_text(m: dict[str, Any]) -> str | None:
             "shared the cores, so absolute times are inflated and noisy, and thread scaling (especially PyTorch's "
             "OpenMP) suffers most. Compare ratios and their intervals, not milliseconds.")
 
+
+FOREIGN_CPU_BUSY = 0.10
 
 # the soak page is written by `make soak` (bench/soak.py), not by this report: a link survives regeneration
 SOAK_LINK = ("Soak (16 sessions for 10 minutes: p50/p99 over time, server RSS slope) and open-loop overload "

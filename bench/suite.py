@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.machine import describe, load_average
+from bench.machine import cpu_seconds, describe, foreign_cpu_share, load_average
 from bench.timing import Timing, measure
 
 # name -> (module, title); run order: the sections that share exports and timings come first
@@ -240,12 +240,15 @@ def run_suite(
     ctx = BenchContext(options, log)
     started = time.time()
     machine = describe(options.threads)
+    cpu_at_start = cpu_seconds()
     errors: dict[str, str] = {}
     durations: dict[str, float] = {}
     peak_rss: dict[str, int] = {}  # MiB of this process after each section (servers and quantiser are children)
 
     def document(complete: bool) -> dict[str, Any]:
         machine["load_average_at_end"] = load_average()  # at the last write: the run's end once complete
+        # the load average counts this run's own servers and clients; the CPU time others used does not
+        machine["foreign_cpu_share"] = foreign_cpu_share(cpu_at_start, cpu_seconds(), time.time() - started, machine["usable_cpus"] or 1)
         ratios, targets = ratios_and_targets(ctx.results, options.smoke)
         return {
             "smoke": options.smoke,

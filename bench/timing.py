@@ -109,6 +109,25 @@ def ratio_ci(numerator: Timing | dict | None, denominator: Timing | dict | None,
     return bootstrap_ci(lambda r: np.median(r[..., 0], axis=1) / np.median(r[..., 1], axis=1), pairs, **kwargs)
 
 
+def independent_ratio_ci(
+    numerator: Timing | dict | None, denominator: Timing | dict | None, **kwargs: Any
+) -> tuple[float, float] | None:
+    """Interval of median(numerator) / median(denominator) for timings taken in different
+    processes (no pairing): each side's calls are resampled on their own."""
+    if numerator is None or denominator is None:
+        return None
+    a = np.asarray(_samples(numerator), dtype=np.float64)
+    b = np.asarray(_samples(denominator), dtype=np.float64)
+    if min(len(a), len(b)) < 3:
+        return None
+    seed = int(kwargs.pop("seed", 0))
+    rng = np.random.default_rng([seed, 1])
+    resamples = int(kwargs.get("resamples", BOOTSTRAP_RESAMPLES))
+    picks_b = rng.integers(0, len(b), size=(resamples, len(b)))
+    medians_b = np.median(b[picks_b], axis=1)
+    return bootstrap_ci(lambda r: np.median(r, axis=1) / medians_b, a, seed=seed, **kwargs)
+
+
 def rate_ci(work: float, timing: Timing | dict | None, **kwargs: Any) -> tuple[float, float] | None:
     """Interval of ``work`` / median(timing) (e.g. FLOPs per ms), resampling the timing's calls."""
     if timing is None:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from bench.report import fmt, fmt_ms, fmt_x
-from bench.timing import ratio, ratio_ci
+from bench.timing import independent_ratio_ci, ratio, ratio_ci
 
 WAIT_POLICIES = ("PASSIVE", "ACTIVE")
 COMPILE_MODE = "default"
@@ -98,16 +98,30 @@ def run_torch_best(ctx) -> dict[str, Any]:
         else:
             ctx.log(f"best PyTorch ({config}): {_label(v)}")
             rows.append(run_variant(ctx, config, v))
-        ok = [r for r in rows if "error" not in r]
-        best = min(ok, key=lambda r: r["torch"]["median_ms"]) if ok else None
-        out["configs"][config] = {
-            "rows": rows,
-            "best": best["variant"] if best else None,
-            "speedup": best["speedup"] if best else None,
-            "speedup_ci": best["speedup_ci"] if best else None,
-            "torch_ms": best["torch"]["median_ms"] if best else None,
-        }
+        out["configs"][config] = verdict(rows)
     return out
+
+
+def verdict(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each runtime at its best: the fastest PyTorch row against onnxruntime in the child where it ran
+    fastest. Not the best row's own pairing: with OMP_WAIT_POLICY=ACTIVE PyTorch's idle OpenMP threads
+    spin on the cores between its calls, so onnxruntime timed beside them is slowed by PyTorch's
+    setting, not its own (a service runs one of the two, never both in one process)."""
+    ok = [r for r in rows if "error" not in r]
+    if not ok:
+        return {"rows": rows, "best": None, "ort_best": None, "speedup": None, "speedup_ci": None, "torch_ms": None, "ort_ms": None}
+    best = min(ok, key=lambda r: r["torch"]["median_ms"])
+    ort = min(ok, key=lambda r: r["onnxruntime"]["median_ms"])
+    return {
+        "rows": rows,
+        "best": best["variant"],
+        "ort_best": ort["variant"],
+        "speedup": ratio(best["torch"]["median_ms"], ort["onnxruntime"]["median_ms"]),
+        "speedup_ci": ratio_ci(best["torch"], best["onnxruntime"]) if ort is best
+        else independent_ratio_ci(best["torch"], ort["onnxruntime"]),
+        "torch_ms": best["torch"]["median_ms"],
+        "ort_ms": ort["onnxruntime"]["median_ms"],
+    }
 
 
 def markdown_torch_best(result: dict[str, Any]) -> list[str]:
@@ -115,7 +129,9 @@ def markdown_torch_best(result: dict[str, Any]) -> list[str]:
         "PyTorch per frame under each setting a user would try, each in its own process (OMP_WAIT_POLICY is read when "
         "torch loads), timed in alternating rounds with onnxruntime at the service's settings "
         f"({result['threads']} threads) in the same process. The interval is a 95 % bootstrap over those rounds; "
-        "the verdict (`ort_vs_best_torch_*`) uses the fastest PyTorch row.",
+        "the verdict (`ort_vs_best_torch_*`) takes each runtime at its best: the fastest PyTorch row against "
+        "onnxruntime in the process where it ran fastest (with OMP_WAIT_POLICY=ACTIVE PyTorch's idle threads spin on the "
+        "cores between its calls and slow whatever runs beside them; its interval then resamples the two sides apart).",
         "",
         "| config | PyTorch | PyTorch ms | onnxruntime ms | onnxruntime speedup | 95 % interval | rounds | max traj diff m |",
         "|---|---|---|---|---|---|---|---|",
@@ -132,6 +148,17 @@ def markdown_torch_best(result: dict[str, Any]) -> list[str]:
                 f"| {'-' if not ci else f'{ci[0]:.2f} to {ci[1]:.2f}'} | {r['torch']['repeats']} "
                 f"| {fmt(r.get('max_abs_trajectory_diff_m'), '.2g')} |"
             )
+    lines.append("")
+    for config, c in result["configs"].items():
+        if c.get("best") is None:
+            lines.append(f"- {config}: no PyTorch variant finished, no verdict.")
+            continue
+        ci = c.get("speedup_ci")
+        lines.append(
+            f"- {config}: PyTorch at its best ({c['best']}) {c['torch_ms']:.1f} ms against onnxruntime at its best "
+            f"({c.get('ort_ms') or 0:.1f} ms, beside {c.get('ort_best')}): **{fmt_x(c['speedup'])}**"
+            + (f" (95 % interval {ci[0]:.2f} to {ci[1]:.2f})" if ci else "")
+        )
     return lines
 
 

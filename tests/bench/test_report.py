@@ -200,3 +200,41 @@ def test_only_a_full_run_with_write_docs_writes_docs():
         output_paths(_args("--json", "/tmp/b.json", "--markdown", "docs/BENCHMARKS.md"))
     with pytest.raises(ValueError, match="--json: required"):
         output_paths(_args("--smoke"))
+
+
+def test_best_torch_verdict_takes_each_runtime_at_its_best():
+    """PyTorch's ACTIVE OpenMP threads spin beside onnxruntime in their own child, so the verdict is
+    the fastest PyTorch row against onnxruntime from the child where it ran fastest."""
+    from bench.timing import independent_ratio_ci
+    from bench.torch_best import verdict
+
+    def timing(ms):
+        return {"median_ms": float(np.median(ms)), "samples_ms": list(ms), "repeats": len(ms)}
+
+    passive = {"variant": "eager, PASSIVE", "torch": timing([50, 51, 49, 50]), "onnxruntime": timing([20, 21, 20, 19])}
+    active = {"variant": "compile, ACTIVE", "torch": timing([30, 31, 29, 30]), "onnxruntime": timing([26, 25, 27, 26])}
+    failed = {"variant": "compile, 1 thread", "error": "did not finish"}
+    v = verdict([passive, active, failed])
+    assert (v["best"], v["ort_best"]) == ("compile, ACTIVE", "eager, PASSIVE")
+    assert v["speedup"] == pytest.approx(30 / 20) and (v["torch_ms"], v["ort_ms"]) == (30, 20)
+    lo, hi = v["speedup_ci"]
+    assert lo <= 1.5 <= hi and lo > 1.3 and hi < 1.7
+    assert independent_ratio_ci(timing([1, 2]), timing([1, 2, 3])) is None  # too few calls for an interval
+    assert verdict([failed])["speedup"] is None
+
+
+def test_busy_text_judges_by_the_cpu_time_others_used_when_it_is_known():
+    # the run's own servers push the load average up; only CPU time outside the run means "not quiet"
+    own_load = {"usable_cpus": 2, "load_average_at_start": [0.3, 0, 0], "load_average_at_end": [2.4, 0, 0]}
+    assert busy_text({**own_load, "foreign_cpu_share": 0.02}) is None
+    assert "35 % of its CPU time" in busy_text({**own_load, "foreign_cpu_share": 0.35})
+
+
+def test_foreign_cpu_share_subtracts_the_run_itself():
+    from bench.machine import cpu_seconds, foreign_cpu_share
+
+    assert foreign_cpu_share((100.0, 10.0), (150.0, 50.0), wall_s=25.0, cpus=2) == pytest.approx(10.0 / 50.0)
+    assert foreign_cpu_share((100.0, 10.0), (120.0, 40.0), wall_s=10.0, cpus=2) == 0.0  # never negative
+    assert foreign_cpu_share(None, (1.0, 1.0), 1.0, 2) is None
+    reading = cpu_seconds()
+    assert reading is not None and reading[0] > 0 and reading[1] > 0
