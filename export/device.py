@@ -24,7 +24,7 @@ from typing import Sequence, Union
 import numpy as np
 import onnxruntime as ort
 
-from export.runtime import RuntimeOptions
+from export.runtime import RuntimeOptions, session_options
 
 Array = Union[np.ndarray, ort.OrtValue]
 
@@ -127,14 +127,9 @@ class DeviceArrays:
         return self._sessions[key]
 
     def _build(self, op: str, count: int) -> ort.InferenceSession:
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = self.options.intra_op_threads
-        so.inter_op_num_threads = 1
-        so.enable_cpu_mem_arena = self.options.enable_cpu_mem_arena
-        for key in ("session.intra_op.allow_spinning", "session.inter_op.allow_spinning"):
-            so.add_session_config_entry(key, "1" if self.options.allow_spinning else "0")
         from export.device_graphs import graph  # needs onnx (the serve-gpu extra)
 
+        so = session_options(self.options)  # the model's threads, arena and spinning settings
         return ort.InferenceSession(graph(op, count), sess_options=so, providers=self.options.provider_list())
 
 

@@ -157,9 +157,9 @@ class PlanOutput:
     # (Hb, Wb) float32 per-cell L2 norm over channels of the head's slot-0 BEV (warp: the new
     # frame's bev; project: bev[b, 0]); only for a job with want_heatmap
     heatmap: np.ndarray | None = None
-    # whether cached.features is finite, measured where it lives (device features are not
-    # copied back to check them); a numpy cached.features is checked as it is now
-    features_finite: bool = True
+    # device features only: whether cached.features is finite, measured on the device (not
+    # copied back to check); a numpy cached.features is checked by non_finite() itself
+    features_finite: bool | None = None
 
     def non_finite(self) -> str | None:
         """The first output that holds a NaN or infinity (``None`` when all are finite).
@@ -426,7 +426,8 @@ class Engine:
 
         new = NewFrames(frames, intrinsics, cam_to_ego, post_rot, post_tran, frustum)
         bev, new_features, own = self.mode.head_bev(self._run, self.arrays, jobs, new)  # (B, T, E, Hb, Wb), (B, ...), B x (...)
-        finite = self.arrays.finite_rows(new_features)  # (B,) bool
+        # (B,) bool on the device; numpy features are checked once, by PlanOutput.non_finite()
+        finite = self.arrays.finite_rows(new_features) if self.arrays.on_device else None
         poses = [[j.frame.ego_to_global] + [h.ego_to_global if h else j.frame.ego_to_global for h in j.history] for j in jobs]
         t_bev = time.perf_counter()
 
@@ -463,7 +464,7 @@ class Engine:
                     head_ms=stats.head_s * 1e3,
                     batch_size=len(jobs),
                     heatmap=np.sqrt(np.square(watched[b, 0], dtype=np.float32).sum(axis=0)) if job.want_heatmap else None,
-                    features_finite=bool(finite[b]),
+                    features_finite=None if finite is None else bool(finite[b]),
                 )
             )
         return outputs
