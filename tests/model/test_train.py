@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import json
+from dataclasses import replace
 import os
 import re
 
@@ -49,6 +50,36 @@ def test_two_steps_lower_the_loss_and_write_a_loadable_checkpoint(tmp_path):
         cfg2, model = load_checkpoint(tmp_path / name)
         assert cfg2 == cfg
     assert (tmp_path / "log.csv").is_file() and (tmp_path / "curves.png").is_file()
+
+
+def test_channels_last_layout_computes_the_same_network(tmp_path):
+    """The faster layout changes memory order only: the same weights plan the same up to rounding,
+    and a run stored before the option existed resumes only in the layout it used."""
+    cfg = small_cfg()
+    samples = small_samples(2)
+    tc = TrainConfig(steps=2, batch_size=2, warmup_steps=0, ema_ramp=1.0, checkpoint_every=1)
+    trainer = Trainer(cfg, tc, samples, tmp_path)
+    convs = [m.weight for m in trainer.model.modules() if isinstance(m, torch.nn.Conv2d) and m.weight.shape[2:] != (1, 1)]
+    assert convs and all(w.is_contiguous(memory_format=torch.channels_last) for w in convs)
+    trainer.run(progress=False, stop_at=1)
+    fast = trainer.model.eval()
+    plain = type(fast)(cfg).eval()
+    plain.load_state_dict({k: v.contiguous() for k, v in fast.state_dict().items()})
+    x = {k: torch.from_numpy(np.asarray(v)) for k, v in make_inputs(cfg, batch=1, seed=7).items()}
+    with torch.no_grad():
+        a, b = fast(**x), plain(**x)
+    for name in ("prior_trajectory", "final_trajectory", "bev_future"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-4, atol=1e-5)
+
+    blob = torch.load(str(tmp_path / "last.pt"), weights_only=True)
+    identity = json.loads(blob["identity"])
+    del identity["train_config"]["channels_last"]  # as stored before the option existed
+    blob["identity"] = json.dumps(identity)
+    torch.save(blob, tmp_path / "last.pt")
+    with pytest.raises(ResumeMismatchError, match=r"channels_last: False -> True"):
+        Trainer(cfg, tc, samples, tmp_path)
+    resumed = Trainer(cfg, replace(tc, channels_last=False), samples, tmp_path)
+    assert resumed.state.step == 1
 
 
 def test_ema_update_formula():
