@@ -1,14 +1,16 @@
 """``resworld ablation``: the paper's Table 3 switches trained side by side on one dataset.
 
-    resworld ablation --data data/synth-tiny --out runs/ablation --steps 300 --ego-status
+    resworld ablation --data data/synth-tiny --out runs/ablation --steps 300 --seeds 0,1
 
-Loads the samples once, trains each variant with the same recipe and seed
-(``resworld train`` settings), evaluates each EMA model on the validation split
-and writes ``ablation.json`` and ``ablation.md``. Variants: ``baseline`` (no
-TR-World, no FGTR), ``tr-world``, ``fgtr``, ``full``, and ``full+future``
-(future supervision on B_future). Each variant's run directory resumes like
-``resworld train --out`` (``--fresh`` starts them over); ``--eval-every`` writes
-each run's validation curve (final and prior trajectory) while it trains.
+Loads the samples once, trains each variant with the same recipe (``resworld
+train``'s recipe flags) for each seed, evaluates each EMA model on the validation
+split and writes ``ablation.json`` (one row per run, and per variant the mean and
+spread over the seeds) and ``ablation.md``. Variants: ``baseline`` (no TR-World,
+no FGTR), ``tr-world``, ``fgtr``, ``full``, and ``full+future`` (future
+supervision on B_future). Run ``<variant>-s<seed>`` resumes like ``resworld train
+--out`` (``--fresh`` starts them over): a long ablation continues where it stopped
+when the same command is run again, and runs already complete are only evaluated.
+``--eval-every`` writes each run's validation curve (final and prior trajectory).
 """
 
 from __future__ import annotations
@@ -16,33 +18,49 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
+from typing import Any
 
-from model.cli_train import VARIANTS, add_loss_arguments, with_loss_arguments
+import numpy as np
+
+from model.cli_train import VARIANTS, add_loss_arguments, add_recipe_arguments, recipe_from, with_loss_arguments
 from model.config import CONFIGS, get_config
-from model.train import ResumeMismatchError, TrainConfig, Trainer
+from model.train import ResumeMismatchError, Trainer
 
 ALL = ("baseline", "tr-world", "fgtr", "full", "full+future")
+# the table's columns: (json key, heading, format)
+COLUMNS = (
+    ("final_uniad_l2", "L2 avg (UniAD)", "{:.3f}"),
+    ("final_uniad_collision", "CR avg % (UniAD)", "{:.2f}"),
+    ("final_vad_l2", "L2 avg (VAD)", "{:.3f}"),
+    ("final_vad_collision", "CR avg % (VAD)", "{:.2f}"),
+    ("prior_vad_l2", "prior L2 avg (VAD)", "{:.3f}"),
+    ("gain_vad_pct", "final vs prior (VAD)", "{:+.1f} %"),
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="tiny", choices=sorted(CONFIGS))
     parser.add_argument("--data", required=True, help="synthetic dataset directory")
-    parser.add_argument("--out", required=True, help="directory for one run per variant and the table")
+    parser.add_argument("--out", required=True, help="directory for one run per variant and seed, and the table")
     parser.add_argument("--variants", default=",".join(ALL), help=f"comma-separated subset of {', '.join(ALL)}")
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--warmup-steps", type=int, default=TrainConfig.warmup_steps)
-    parser.add_argument("--ema-ramp", type=float, default=TrainConfig.ema_ramp, help="EMA decay ramp in updates")
-    add_loss_arguments(parser)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds; every variant trains once per seed")
     parser.add_argument("--ego-status", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--residual-refinement", action="store_true", help="every variant with final = prior + MLP correction")
-    parser.add_argument("--eval-every", type=int, default=0, help="validation metrics every N steps into each run's eval_log")
-    parser.add_argument("--fresh", action="store_true", help="start every variant's run over instead of resuming it")
+    add_loss_arguments(parser)
+    add_recipe_arguments(parser, skip=("seed",))
+    parser.add_argument("--fresh", action="store_true", help="start every run over instead of resuming it")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def parse_list(text: str, what: str, allowed: tuple[str, ...] | None = None) -> list[str]:
+    items = [v.strip() for v in text.split(",") if v.strip()]
+    if not items:
+        raise SystemExit(f"resworld ablation: --{what} names nothing")
+    unknown = [v for v in items if allowed is not None and v not in allowed]
+    if unknown:
+        raise SystemExit(f"resworld ablation: unknown {what} {unknown}; choose from {allowed}")
+    return items
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,53 +68,80 @@ def run(args: argparse.Namespace) -> int:
     from model.data import SampleTable
     from model.evaluate import evaluate, module_planner
 
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in variants if v not in ALL]
-    if unknown:
-        raise SystemExit(f"resworld ablation: unknown variants {unknown}; choose from {ALL}")
+    variants = parse_list(args.variants, "variants", ALL)
+    try:
+        seeds = [int(v) for v in parse_list(args.seeds, "seeds")]
+    except ValueError:
+        raise SystemExit(f"resworld ablation: --seeds takes comma-separated integers, not {args.seeds!r}") from None
     base = get_config(args.config).replace(flags__ego_status=args.ego_status, flags__residual_refinement=args.residual_refinement)
     base = with_loss_arguments(base, args)
     dataset = SynthDataset(args.data)
     train = SampleTable(dataset, "train", base.num_frames - 1, wrap_yaw=base.can_bus_wrap_yaw, can_bus_rotation=base.can_bus_rotation)
     val = SampleTable(dataset, "val", base.num_frames - 1, require_future=True, wrap_yaw=base.can_bus_wrap_yaw, can_bus_rotation=base.can_bus_rotation)
-    tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                     warmup_steps=args.warmup_steps, ema_ramp=args.ema_ramp, eval_every=args.eval_every)
     out = Path(args.out)
     rows = []
     for name in variants:
         cfg = base.replace(**VARIANTS[name.split("+")[0]], flags__future_supervision=name.endswith("+future"))
-        start = time.perf_counter()
-        try:
-            trainer = Trainer(cfg, tc, train, out / name.replace("+", "-"), val_samples=val if args.eval_every else None,
-                              fresh=args.fresh, log=lambda line, n=name: print(f"[{n}] {line}", flush=True))
-        except ResumeMismatchError as exc:
-            print(f"resworld ablation: {exc}", file=sys.stderr)
-            return 2
-        model = trainer.run(progress=not args.no_progress)
-        result = evaluate(module_planner(model), val)
-        row = {"variant": name, "train_s": round(time.perf_counter() - start, 1), "samples": result["samples"]}
-        for r in result["rows"]:
-            if r["method"] in ("model", "prior"):
-                key = "final" if r["method"] == "model" else "prior"
-                row[f"{key}_{r['style']}"] = {"l2_avg": r["l2"]["avg"], "collision_avg": r["collision"]["avg"]}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-    (out / "ablation.json").write_text(json.dumps({"steps": args.steps, "rows": rows}, indent=2) + "\n")
-    (out / "ablation.md").write_text(markdown(rows, args.steps) + "\n")
-    print(markdown(rows, args.steps))
+        for seed in seeds:
+            tc = recipe_from(args, seed=seed)
+            tag = f"{name}/s{seed}"
+            try:
+                trainer = Trainer(cfg, tc, train, out / f"{name.replace('+', '-')}-s{seed}", val_samples=val if tc.eval_every else None,
+                                  fresh=args.fresh, log=lambda line, t=tag: print(f"[{t}] {line}", flush=True))
+            except ResumeMismatchError as exc:
+                print(f"resworld ablation: {exc}", file=sys.stderr)
+                return 2
+            model = trainer.run(progress=not args.no_progress)
+            row = {"variant": name, "seed": seed, "train_min": round(trainer.state.train_seconds / 60, 1),
+                   **result_columns(evaluate(module_planner(model), val))}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    steps = recipe_from(args).steps
+    summary = summarise(rows)
+    (out / "ablation.json").write_text(json.dumps({"steps": steps, "seeds": seeds, "rows": rows, "variants": summary}, indent=2) + "\n")
+    (out / "ablation.md").write_text(markdown(summary, steps, seeds, rows[0]["samples"]) + "\n")
+    print(markdown(summary, steps, seeds, rows[0]["samples"]))
     return 0
 
 
-def markdown(rows: list[dict], steps: int) -> str:
-    lines = [
-        "| variant | L2 avg (UniAD) | CR avg % (UniAD) | L2 avg (VAD) | CR avg % (VAD) | prior L2 avg (UniAD) | final - prior (UniAD) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        u, v, p = r["final_uniad"], r["final_vad"], r["prior_uniad"]
-        lines.append(
-            f"| {r['variant']} | {u['l2_avg']:.3f} | {u['collision_avg']:.2f} | {v['l2_avg']:.3f} | {v['collision_avg']:.2f} | {p['l2_avg']:.3f}"
-            f" | {u['l2_avg'] - p['l2_avg']:+.3f} |"
-        )
-    lines.append(f"\n{steps} training steps per variant; {rows[0]['samples'] if rows else 0} validation samples.")
+def result_columns(result: dict[str, Any]) -> dict[str, float]:
+    """One run's table columns from its ``evaluate`` result."""
+    row: dict[str, Any] = {"samples": result["samples"]}
+    for r in result["rows"]:
+        if r["method"] in ("model", "prior"):
+            key = "final" if r["method"] == "model" else "prior"
+            row[f"{key}_{r['style']}_l2"] = r["l2"]["avg"]
+            row[f"{key}_{r['style']}_collision"] = r["collision"]["avg"]
+    row["gain_vad_pct"] = 100.0 * (row["final_vad_l2"] - row["prior_vad_l2"]) / row["prior_vad_l2"]
+    row["gain_uniad_pct"] = 100.0 * (row["final_uniad_l2"] - row["prior_uniad_l2"]) / row["prior_uniad_l2"]
+    return row
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per variant (in the order trained): every column's mean, min and max over the seeds."""
+    out = []
+    for name in dict.fromkeys(r["variant"] for r in rows):
+        runs = [r for r in rows if r["variant"] == name]
+        entry: dict[str, Any] = {"variant": name, "seeds": [r["seed"] for r in runs], "train_min": sum(r["train_min"] for r in runs)}
+        for key in [k for k in runs[0] if k not in ("variant", "seed", "samples", "train_min")]:
+            values = np.array([r[key] for r in runs], float)
+            entry[key] = {"mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
+        out.append(entry)
+    return out
+
+
+def markdown(summary: list[dict[str, Any]], steps: int, seeds: list[int], samples: int) -> str:
+    several = len(seeds) > 1
+    lines = ["| variant | " + " | ".join(h for _, h, _ in COLUMNS) + " | training min |", "|---" * (len(COLUMNS) + 2) + "|"]
+    for entry in summary:
+        cells = []
+        for key, _, fmt in COLUMNS:
+            v = entry[key]
+            cell = fmt.format(v["mean"])
+            if several:
+                cell += f" ({fmt.format(v['max'] - v['min']).lstrip('+')})"
+            cells.append(cell)
+        lines.append(f"| {entry['variant']} | " + " | ".join(cells) + f" | {entry['train_min']:.0f} |")
+    note = f"mean over seeds {', '.join(map(str, seeds))}; in brackets the spread (max - min)" if several else f"seed {seeds[0]}"
+    lines.append(f"\n{steps} training steps per run; {samples} validation samples; {note}; training minutes summed over the seeds.")
     return "\n".join(lines)

@@ -18,6 +18,7 @@ import sys
 import time
 from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 from model.config import CONFIGS, LossConfig, ResWorldConfig, get_config
 from model.train import ResumeMismatchError, TrainConfig, Trainer
@@ -60,12 +61,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-eval", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     add_loss_arguments(parser)
+    add_recipe_arguments(parser)
+
+
+def add_recipe_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+    """``--steps``, ``--lr``, ... : one flag per ``TrainConfig`` field (default: the field's)."""
     for f in fields(TrainConfig):
+        if f.name in skip:
+            continue
         flag, dest = f"--{f.name.replace('_', '-')}", f"tc_{f.name}"
         if isinstance(f.default, bool):  # --depth-loss / --no-depth-loss (type=bool would read "False" as true)
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, dest=dest)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, dest=dest,
+                                help=f"(default {'on' if f.default else 'off'})")
         else:
-            parser.add_argument(flag, type=type(f.default), default=None, dest=dest)
+            parser.add_argument(flag, type=type(f.default), default=None, dest=dest, metavar=f.name.upper(),
+                                help=f"(default {f.default:g})")
+
+
+def recipe_from(args: argparse.Namespace, **overrides: Any) -> TrainConfig:
+    """The ``TrainConfig`` the recipe flags ask for (fields not given keep their defaults)."""
+    given = {f.name: getattr(args, f"tc_{f.name}") for f in fields(TrainConfig) if getattr(args, f"tc_{f.name}", None) is not None}
+    return TrainConfig(**{**given, **overrides})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -84,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if args.residual_refinement:
         cfg = cfg.replace(flags__residual_refinement=True)
     cfg = with_loss_arguments(cfg, args)
-    tc = TrainConfig(**{f.name: getattr(args, f"tc_{f.name}") for f in fields(TrainConfig) if getattr(args, f"tc_{f.name}") is not None})
+    tc = recipe_from(args)
     if args.synth_scenes:
         if not (Path(args.data) / "index.json").is_file():
             render = RenderConfig(height=cfg.image.height, width=cfg.image.width)

@@ -69,20 +69,32 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
     assert stationary["l2"]["3s"] >= stationary["l2"]["1s"]  # distance to a growing future
 
 
-def test_ablation_cli_trains_and_tabulates_variants(small_world, tmp_path):
+def test_ablation_cli_trains_each_variant_per_seed_and_tabulates_mean_and_spread(small_world, tmp_path):
     root, _ = small_world
-    subprocess.run(
-        [sys.executable, "-m", "resworld.cli", "ablation", "--data", str(root / "data"), "--out", str(tmp_path),
-         "--steps", "1", "--batch-size", "2", "--variants", "baseline,full+future"],
-        check=True, capture_output=True, text=True,
-    )  # fmt: skip
+    command = [sys.executable, "-m", "resworld.cli", "ablation", "--data", str(root / "data"), "--out", str(tmp_path),
+               "--steps", "1", "--batch-size", "2", "--variants", "baseline,full+future", "--seeds", "0,1", "--threads", "1"]
+    subprocess.run(command, check=True, capture_output=True, text=True)
     result = json.loads((tmp_path / "ablation.json").read_text())
-    assert [r["variant"] for r in result["rows"]] == ["baseline", "full+future"]
+    assert [(r["variant"], r["seed"]) for r in result["rows"]] == [("baseline", 0), ("baseline", 1), ("full+future", 0), ("full+future", 1)]
     for row in result["rows"]:
-        assert np.isfinite(row["final_vad"]["l2_avg"]) and np.isfinite(row["prior_uniad"]["l2_avg"])
+        assert np.isfinite(row["final_vad_l2"]) and np.isfinite(row["prior_uniad_l2"])
+        assert row["gain_vad_pct"] == pytest.approx(100 * (row["final_vad_l2"] - row["prior_vad_l2"]) / row["prior_vad_l2"])
     baseline = result["rows"][0]  # no FGTR: the final trajectory is the prior
-    assert baseline["final_uniad"]["l2_avg"] == baseline["prior_uniad"]["l2_avg"]
-    assert (tmp_path / "full-future" / "ema.safetensors").is_file() and (tmp_path / "ablation.md").is_file()
+    assert baseline["final_uniad_l2"] == baseline["prior_uniad_l2"] and baseline["gain_vad_pct"] == 0.0
+    assert result["rows"][2]["final_vad_l2"] != result["rows"][3]["final_vad_l2"]  # the seeds train different models
+    full = result["variants"][1]
+    values = [r["final_vad_l2"] for r in result["rows"][2:]]
+    assert full["variant"] == "full+future" and full["seeds"] == [0, 1]
+    assert full["final_vad_l2"] == pytest.approx({"mean": np.mean(values), "min": min(values), "max": max(values)})
+    table = (tmp_path / "ablation.md").read_text()
+    assert f"{np.mean(values):.3f} ({max(values) - min(values):.3f})" in table and "seeds 0, 1" in table
+    assert (tmp_path / "full-future-s1" / "ema.safetensors").is_file()
+
+    # run again: every run is complete, so nothing trains and the table is the same
+    again = subprocess.run(command, check=True, capture_output=True, text=True)
+    assert "step 1/1 (" not in again.stdout and "resuming" in again.stdout
+    rows_again = json.loads((tmp_path / "ablation.json").read_text())["rows"]
+    assert [{**r, "train_min": 0} for r in rows_again] == [{**r, "train_min": 0} for r in result["rows"]]
 
 
 def test_prior_row_is_computed_from_the_prior_trajectory(small_world):
