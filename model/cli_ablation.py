@@ -112,8 +112,10 @@ def result_columns(result: dict[str, Any]) -> dict[str, float]:
             key = "final" if r["method"] == "model" else "prior"
             row[f"{key}_{r['style']}_l2"] = r["l2"]["avg"]
             row[f"{key}_{r['style']}_collision"] = r["collision"]["avg"]
-    row["gain_vad_pct"] = 100.0 * (row["final_vad_l2"] - row["prior_vad_l2"]) / row["prior_vad_l2"]
-    row["gain_uniad_pct"] = 100.0 * (row["final_uniad_l2"] - row["prior_uniad_l2"]) / row["prior_uniad_l2"]
+    for style in ("vad", "uniad"):
+        gain = result["refinement"][style]  # the model gives its prior: the interval over scenes is there
+        row[f"gain_{style}_pct"] = gain["change_pct"]
+        row[f"gain_{style}_ci95_pct"] = gain["ci95_pct"]
     return row
 
 
@@ -123,7 +125,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for name in dict.fromkeys(r["variant"] for r in rows):
         runs = [r for r in rows if r["variant"] == name]
         entry: dict[str, Any] = {"variant": name, "seeds": [r["seed"] for r in runs], "train_min": sum(r["train_min"] for r in runs)}
-        for key in [k for k in runs[0] if k not in ("variant", "seed", "samples", "train_min")]:
+        for key in [k for k, v in runs[0].items() if isinstance(v, float) and k != "train_min"]:
             values = np.array([r[key] for r in runs], float)
             entry[key] = {"mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
         out.append(entry)

@@ -41,6 +41,7 @@ class SampleTable(Sequence):
         self.frames: list[Any] = []
         self.index: list[tuple[int, ...]] = []
         self.next_index: list[int] = []
+        self.scene_of: list[str] = []  # per sample: its scene (the evaluation's bootstrap resamples scenes)
         self.wrap_yaw = wrap_yaw
         self.can_bus_rotation = check_can_bus_rotation(can_bus_rotation)
         scenes = dataset.split(split) if split else dataset.scene_ids
@@ -54,6 +55,7 @@ class SampleTable(Sequence):
                     continue
                 picks = dataset.history_indices(scene_id, i, num_history)
                 self.index.append(tuple(base + j for j, _ in picks))
+                self.scene_of.append(str(scene_id))
                 # the frame one history step later (future supervision); itself at the scene end
                 step = dataset.history_step
                 self.next_index.append(base + i + step if i + step < n else base + i)
@@ -82,6 +84,7 @@ class SampleTable(Sequence):
             "next_images": self.frames[self.next_index[i]].images,
             "next_ego_to_global": self.frames[self.next_index[i]].ego_to_global,
             "next_valid": np.bool_(self.next_index[i] != self.index[i][0]),
+            "scene": self.scene_of[i],
         }
 
     def _can_bus_rows(self, frames: Sequence[Any]) -> np.ndarray:

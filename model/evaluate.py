@@ -5,12 +5,17 @@ directory run through onnxruntime; both see the same samples and produce the
 same JSON layout::
 
     {"rows": [{"method", "style", "l2": {"1s", "2s", "3s", "avg"},
-               "collision": {"1s", "2s", "3s", "avg"}}, ...], "samples": N}
+               "collision": {"1s", "2s", "3s", "avg"}}, ...], "samples": N,
+     "refinement": {"uniad" | "vad": {"final_l2_avg", "prior_l2_avg", "change_pct",
+                    "ci95_pct", "clusters", "clusters_better"}, "resamples": R}}
 
 L2 in metres, collision in %. Methods: ``model`` (the final, refined trajectory),
 ``prior`` (the same model's prior trajectory, so that the refinement's gain is in
 every table) and the baselines constant velocity from the CAN bus (current velocity
-held for 3 s) and stationary (all zeros).
+held for 3 s) and stationary (all zeros). ``refinement`` (only with a prior) is the
+final's change of average L2 against the prior with a 95 % paired bootstrap
+interval over scenes: the samples of one scene are not independent, so whole
+scenes are resampled (a sample without a ``scene`` is a cluster of its own).
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ TRAJECTORY_KEYS = ("final_trajectory", "prior_trajectory")
 Planner = Callable[[dict[str, np.ndarray]], "Mapping[str, np.ndarray] | np.ndarray"]
 # method name of each trajectory in the tables
 METHOD_OF = {"final_trajectory": "model", "prior_trajectory": "prior"}
+# resamples of the refinement's bootstrap interval (seeded: the same samples give the same interval)
+BOOTSTRAP_RESAMPLES = 4000
+STYLE_NAMES = {"uniad": "UniAD", "vad": "VAD"}
 
 
 def torch_planner(checkpoint: str | Path) -> tuple[Planner, dict[str, Any]]:
@@ -98,20 +106,59 @@ def evaluate(planner: Planner | None, samples: Sequence[dict[str, Any]], batch_s
     if planner is not None:
         planned["model"] = MetricAccumulator()
     kept = 0
+    paired: list[tuple[Any, dict[str, tuple[float, float]]]] = []  # (scene, style -> (final, prior) avg L2)
     for chunk in _scored_chunks(samples, batch_size):
-        kept += len(chunk)
         preds = trajectories(planner, stack(chunk, INPUT_KEYS)) if planner is not None else {}
         for j, sample in enumerate(chunk):
             gt = cumulative(sample["gt_future"])
             occ = occupancy(sample["agent_boxes"], sample["agent_valid"])
             command = int(sample["command"])
+            scored = {}
             for key in TRAJECTORY_KEYS:  # model first, then prior
                 if key in preds:
-                    planned.setdefault(METHOD_OF[key], MetricAccumulator()).add(cumulative(preds[key][j, command]), gt, occ)
+                    scored[key] = planned.setdefault(METHOD_OF[key], MetricAccumulator()).add(cumulative(preds[key][j, command]), gt, occ)
+            if len(scored) == len(TRAJECTORY_KEYS):
+                final, prior = scored["final_trajectory"], scored["prior_trajectory"]
+                averages = {style: (float(np.mean(list(getattr(final, f"l2_{style}").values()))),
+                                    float(np.mean(list(getattr(prior, f"l2_{style}").values())))) for style in ("uniad", "vad")}
+                paired.append((sample.get("scene", ("sample", kept + j)), averages))
             baselines["constant_velocity"].add(cumulative(constant_velocity_offsets(sample["can_bus"][0])), gt, occ)
             baselines["stationary"].add(np.zeros_like(gt), gt, occ)
+        kept += len(chunk)
     rows = [row for name, acc in {**planned, **baselines}.items() for row in acc.rows(name)]
-    return {"rows": rows, "samples": kept}
+    result: dict[str, Any] = {"rows": rows, "samples": kept}
+    if paired:
+        result["refinement"] = refinement_interval(paired)
+    return result
+
+
+def refinement_interval(paired: Sequence[tuple[Any, Mapping[str, tuple[float, float]]]], resamples: int = BOOTSTRAP_RESAMPLES) -> dict[str, Any]:
+    """The final's change of average L2 against the prior (%), with a 95 % interval from a
+    paired bootstrap that resamples whole clusters (scenes).
+
+    ``paired``: per sample its cluster key and, per metric style, (final, prior) average L2.
+    """
+    keys = list(dict.fromkeys(key for key, _ in paired))
+    where = {key: i for i, key in enumerate(keys)}
+    rng = np.random.default_rng(0)
+    picks = rng.integers(0, len(keys), (resamples, len(keys)))  # the same resamples for both styles
+    out: dict[str, Any] = {"resamples": resamples}
+    for style in ("uniad", "vad"):
+        sums = np.zeros((len(keys), 2))  # per cluster: sum of final, sum of prior
+        for key, averages in paired:
+            sums[where[key]] += averages[style]
+        final, prior = sums[:, 0].sum(), sums[:, 1].sum()
+        boot = sums[picks].sum(axis=1)  # (resamples, 2)
+        change = 100.0 * (boot[:, 0] - boot[:, 1]) / np.maximum(boot[:, 1], 1e-12)
+        out[style] = {
+            "final_l2_avg": final / len(paired),
+            "prior_l2_avg": prior / len(paired),
+            "change_pct": 100.0 * (final - prior) / prior if prior > 0 else 0.0,
+            "ci95_pct": [float(np.percentile(change, 2.5)), float(np.percentile(change, 97.5))],
+            "clusters": len(keys),
+            "clusters_better": int((sums[:, 0] < sums[:, 1]).sum()),
+        }
+    return out
 
 
 def _scored_chunks(samples: Sequence[dict[str, Any]], batch_size: int):
@@ -184,20 +231,29 @@ def markdown_table(result: dict[str, Any]) -> str:
         cr = " | ".join(f"{row['collision'][k]:.2f}" for k in ("1s", "2s", "3s", "avg"))
         lines.append(f"| {row['method']} | {row['style']} | {l2} | {cr} |")
     lines.append(f"\n{result['samples']} samples; L2 in m, collision rate (CR) in %.")
-    gain = refinement_gain(result)
-    if gain is not None:
-        lines.append(
-            f"Refinement (model against its own prior, UniAD avg L2): {gain['final_l2_avg']:.3f} m against "
-            f"{gain['prior_l2_avg']:.3f} m ({gain['change_pct']:+.1f} %; negative = the refinement helps)."
-        )
+    for style in ("uniad", "vad"):
+        gain = refinement_gain(result, style)
+        if gain is None:
+            continue
+        text = (f"Refinement (model against its own prior, {STYLE_NAMES[style]} avg L2): {gain['final_l2_avg']:.3f} m against "
+                f"{gain['prior_l2_avg']:.3f} m ({gain['change_pct']:+.1f} %")
+        if "ci95_pct" in gain:
+            low, high = gain["ci95_pct"]
+            text += f", 95 % interval over {gain['clusters']} scenes [{low:+.1f}, {high:+.1f}] %, better in {gain['clusters_better']} of them"
+        lines.append(text + "; negative = the refinement helps).")
     return "\n".join(lines)
 
 
-def refinement_gain(result: dict[str, Any], style: str = "uniad") -> dict[str, float] | None:
-    """Final against prior average L2 of one metric style; None without a prior row."""
+def refinement_gain(result: dict[str, Any], style: str = "uniad") -> dict[str, Any] | None:
+    """Final against prior average L2 of one metric style (with the bootstrap interval when
+    the result has one); None without a prior row."""
     rows = {(r["method"], r["style"]): r for r in result["rows"]}
     final, prior = rows.get(("model", style)), rows.get(("prior", style))
     if final is None or prior is None:
         return None
     f, p = final["l2"]["avg"], prior["l2"]["avg"]
-    return {"final_l2_avg": f, "prior_l2_avg": p, "change_pct": 100.0 * (f - p) / p if p > 0 else 0.0}
+    gain: dict[str, Any] = {"final_l2_avg": f, "prior_l2_avg": p, "change_pct": 100.0 * (f - p) / p if p > 0 else 0.0}
+    interval = result.get("refinement", {}).get(style)
+    if interval is not None:
+        gain.update({k: interval[k] for k in ("ci95_pct", "clusters", "clusters_better")})
+    return gain

@@ -118,12 +118,13 @@ class MetricAccumulator:
         default_factory=lambda: {k: {h: 0.0 for h in HORIZONS} for k in ("l2_vad", "l2_uniad", "col_vad", "col_uniad")}
     )
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, occ: np.ndarray) -> None:
+    def add(self, pred: np.ndarray, gt: np.ndarray, occ: np.ndarray) -> SampleMetrics:
         m = sample_metrics(pred, gt, occ)
         for name in self.sums:
             for h, v in getattr(m, name).items():
                 self.sums[name][h] += v
         self.samples += 1
+        return m
 
     def rows(self, method: str) -> list[dict]:
         """Rows in the eval JSON layout, one per style."""

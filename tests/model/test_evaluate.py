@@ -15,7 +15,7 @@ from clients.world import RenderConfig, SynthDataset, write_dataset
 from model.checkpoint import save_checkpoint
 from model.config import get_config
 from model.data import SampleTable
-from model.evaluate import INPUT_KEYS, evaluate, load_planner, markdown_table, refinement_gain
+from model.evaluate import INPUT_KEYS, evaluate, load_planner, markdown_table, refinement_gain, refinement_interval
 from model.network import ResWorld
 
 
@@ -132,6 +132,28 @@ def test_model_rows_differ_where_the_refinement_changes_the_plan(small_world):
     gain = refinement_gain(result)
     assert gain["final_l2_avg"] == rows[("model", "uniad")]["l2"]["avg"] and gain["prior_l2_avg"] == rows[("prior", "uniad")]["l2"]["avg"]
     assert "Refinement (model against its own prior" in markdown_table(result)
+    for style in ("uniad", "vad"):  # the interval's point estimate is the rows' change
+        interval = result["refinement"][style]
+        assert interval["change_pct"] == pytest.approx(refinement_gain(result, style)["change_pct"], rel=1e-9)
+        assert interval["clusters"] == 2  # the small world's two scenes
+    assert "95 % interval over 2 scenes" in markdown_table(result)
+
+
+def test_refinement_interval_resamples_whole_scenes():
+    # scene a: the refinement halves the error (two samples), b: no change, c: it doubles it
+    paired = [("a", {"uniad": (1.0, 2.0), "vad": (1.0, 2.0)}), ("a", {"uniad": (1.0, 2.0), "vad": (1.0, 2.0)}),
+              ("b", {"uniad": (3.0, 3.0), "vad": (3.0, 3.0)}), ("c", {"uniad": (2.0, 1.0), "vad": (2.0, 1.0)})]
+    out = refinement_interval(paired, resamples=2000)
+    vad = out["vad"]
+    assert vad["change_pct"] == pytest.approx(100 * (7 - 8) / 8)
+    assert (vad["final_l2_avg"], vad["prior_l2_avg"]) == (7 / 4, 8 / 4)
+    assert (vad["clusters"], vad["clusters_better"]) == (3, 1)
+    low, high = vad["ci95_pct"]
+    assert -50.0 <= low < vad["change_pct"] < high <= 100.0  # all-a and all-c are the extremes
+    assert refinement_interval(paired, resamples=2000) == out  # seeded
+    # the same gain in every scene: no spread
+    same = [(k, {"uniad": (1.0, 2.0), "vad": (3.0, 4.0)}) for k in "abcd"]
+    assert refinement_interval(same)["vad"]["ci95_pct"] == pytest.approx([-25.0, -25.0])
 
 
 def test_train_cli_runs_future_supervision_resumes_and_refuses_another_recipe(small_world, tmp_path):
