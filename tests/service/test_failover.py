@@ -141,9 +141,17 @@ def test_the_same_frame_on_both_replicas_commits_once(fleet, warp_model, warp_re
 def test_sessions_spread_over_replicas_and_stay_put(fleet, warp_model, warp_references):
     f0, f1 = warp_references["2hz"].frames[:2]
     cams = warp_model.cameras
+    replica_ids = {r.id for r in fleet.replicas}
     owners = {}
     with httpx.Client(base_url=fleet.router.url, timeout=120) as client:
-        for k in range(8):
+        # The ring is built from the replicas' addresses (free ports: a new ring each run), so
+        # its shares vary and 8 sessions now and then all land on one of 2 replicas. Sessions
+        # go on until both replicas hold one (at least 8, at most 64): with a share p a
+        # working router fails with p**64 (below 1e-6 up to p = 0.8); one that pins every
+        # session to one replica still fails.
+        for k in range(64):
+            if k >= 8 and set(owners.values()) == replica_ids:
+                break
             sid = f"spread-{k}"
             first = post(client, {"frames": [frame_json(f0, cams, session_id=sid)]}, sid, retries=0)
             second = post(client, {"frames": [frame_json(f1, cams, session_id=sid)]}, sid, retries=0)
@@ -152,7 +160,7 @@ def test_sessions_spread_over_replicas_and_stay_put(fleet, warp_model, warp_refe
             owners[sid] = first.headers["x-replica-id"]
         info = client.get("/v1/sessions/spread-0")  # routed by the path segment to the same replica
         assert info.headers["x-replica-id"] == owners["spread-0"]
-    assert set(owners.values()) == {r.id for r in fleet.replicas}
+    assert set(owners.values()) == replica_ids, f"{len(owners)} sessions, all on {set(owners.values())}"
 
 
 def test_store_restart_mid_stream_degrades_then_writes_back(warp_model, warp_references, tmp_path):
