@@ -1,8 +1,17 @@
-"""Shared test helpers: a plausible 6-camera rig and k + 1 frames of inputs (numpy)."""
+"""Shared test helpers: a plausible 6-camera rig, k + 1 frames of inputs (numpy), tiny exports.
+
+``export_tiny(mode, deform_op)`` is the one cache of seeded random-init tiny exports
+for the whole run: every test directory (export, service, deploy, model) asks it,
+so each (temporal mode, deform op) is exported once per session, not once per
+directory (an export is most of a minute of torch.onnx on 2 cores).
+"""
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: see resworld/cli.py
 
@@ -69,3 +78,47 @@ def make_inputs(cfg, batch: int = 1, frames: int | None = None, seed: int = 0) -
 @pytest.fixture
 def inputs_factory():
     return make_inputs
+
+
+@dataclass
+class TinyExport:
+    """A real ``export.exporter.export_model`` run (its own validation included) of the
+    seeded random-init tiny model; the PyTorch model it came from stays as the reference."""
+
+    mode: str
+    deform_op: str
+    model_dir: Path
+    cfg: Any  # model.config.ResWorldConfig
+    model: Any  # model.network.ResWorld, eval mode, unpatched
+    manifest: Any  # export.manifest.Manifest
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.manifest.cameras)
+
+
+@pytest.fixture(scope="session")
+def export_tiny(tmp_path_factory):
+    """``export_tiny(mode="warp", deform_op="gridsample") -> TinyExport``, made on first use, shared by every test.
+
+    The exports are read only: a test that changes files copies the directory first.
+    """
+    torch = pytest.importorskip("torch")
+    from export.exporter import export_model
+    from model.config import get_config
+    from model.network import ResWorld
+
+    cache: dict[tuple[str, str], TinyExport] = {}
+
+    def _export(mode: str = "warp", deform_op: str = "gridsample") -> TinyExport:
+        key = (mode, deform_op)
+        if key not in cache:
+            cfg = get_config("tiny").replace(flags__temporal_mode=mode)
+            torch.manual_seed(0)
+            model = ResWorld(cfg).eval()
+            out = tmp_path_factory.mktemp(f"tiny-{mode}-{deform_op}")
+            manifest = export_model(cfg, out, model=model, seed=0, deform_op=deform_op, log=None)
+            cache[key] = TinyExport(mode, deform_op, out, cfg, model, manifest)
+        return cache[key]
+
+    return _export

@@ -7,6 +7,7 @@ by the tests below. Nothing here looks at how fast anything was.
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -15,12 +16,15 @@ from bench.suite import SECTIONS
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
+def smoke_run(tmp_path_factory, export_tiny):
     pytest.importorskip("torch")
     from resworld.cli import main
 
     out = tmp_path_factory.mktemp("bench")
     json_path, md_path = out / "bench.json", out / "BENCHMARKS.md"
+    # the suite reuses a cached export of the same config and weights: the session's random-init
+    # tiny project export is that one (the warp model is the shipped checkpoint, exported here)
+    shutil.copytree(export_tiny("project").model_dir, out / "cache" / "tiny-project")
     code = main(["bench", "--smoke", "--quiet", "--json", str(json_path), "--markdown", str(md_path), "--cache-dir", str(out / "cache")])
     return code, json.loads(json_path.read_text()), md_path.read_text()
 
@@ -31,6 +35,9 @@ def test_every_section_ran(smoke_run):
     assert code == 0
     assert set(doc["sections"]) == set(SECTIONS)
     assert doc["smoke"] is True
+    # an export of the same config and weights is reused; the shipped checkpoint's is made
+    assert doc["models"]["tiny-project"]["reused_export"] is True
+    assert doc["models"]["tiny-warp"]["reused_export"] is False
 
 
 def test_json_has_the_ratios_beside_the_tables(smoke_run):

@@ -4,33 +4,29 @@ prior trajectory as its own row; training runs from the command line (future sup
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-import torch
 
 from clients.world import RenderConfig, SynthDataset, write_dataset
 from model.checkpoint import save_checkpoint
-from model.config import get_config
 from model.data import SampleTable
 from model.evaluate import INPUT_KEYS, evaluate, load_planner, markdown_table, refinement_gain, refinement_interval
-from model.network import ResWorld
 
 
 @pytest.fixture(scope="module")
-def small_world(tmp_path_factory):
-    cfg = get_config("tiny")
+def small_world(tmp_path_factory, export_tiny):
+    """Two small synthetic scenes, the seeded random-init tiny model as a checkpoint and its export."""
+    exported = export_tiny("warp")
+    cfg = exported.cfg
     root = tmp_path_factory.mktemp("synth")
     render = RenderConfig(height=cfg.image.height, width=cfg.image.width)
     write_dataset(root / "data", num_scenes=2, seed=7, frames_per_scene=12, render=render, val_fraction=0.5)
-    torch.manual_seed(0)
-    model = ResWorld(cfg).eval()
-    ckpt = save_checkpoint(model, root / "tiny.safetensors")
-    from export.exporter import export_model
-
-    export_model(cfg, root / "onnx", model=model, log=None)
+    save_checkpoint(exported.model, root / "tiny.safetensors")
+    shutil.copytree(exported.model_dir, root / "onnx")
     return root, cfg
 
 

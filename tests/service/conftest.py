@@ -1,9 +1,10 @@
 """Fixtures of the service tests: tiny exported models, synthetic drives, request builders.
 
-The session-scoped exports are real (``export.exporter.export_model`` of a seeded
-random-init tiny model, warp and project). The PyTorch model each export came
-from stays in memory as the offline reference. Images are PNG (lossless), so the
-service and the offline model see the same pixels.
+The exports are real (``export.exporter.export_model`` of a seeded random-init tiny
+model, warp and project), from the session's one export cache (``export_tiny`` in
+tests/conftest.py). The PyTorch model each export came from stays in memory as the
+offline reference. Images are PNG (lossless), so the service and the offline model
+see the same pixels.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from tests.conftest import TinyExport
+
 with warnings.catch_warnings():  # starlette's TestClient nags about its httpx transport once, at import
     warnings.simplefilter("ignore")
     import fastapi.testclient  # noqa: F401
@@ -32,46 +35,18 @@ TOLERANCE_S = 0.15
 # --------------------------------------------------------------------------- exported models
 
 
-@dataclass
-class Exported:
-    mode: str
-    model_dir: Path
-    cfg: Any
-    model: Any  # model.network.ResWorld, eval mode
-    manifest: Any
-
-    @property
-    def cameras(self) -> list[str]:
-        return list(self.manifest.cameras)
-
-
-def _export(tmp_path_factory: pytest.TempPathFactory, mode: str) -> Exported:
-    torch = pytest.importorskip("torch")
-    from export.exporter import export_model
-    from model.config import get_config
-    from model.network import ResWorld
-
-    cfg = get_config("tiny").replace(flags__temporal_mode=mode)
-    torch.manual_seed(0)
-    model = ResWorld(cfg).eval()
-    out = tmp_path_factory.mktemp(f"tiny-{mode}")
-    # validate=False: parity with PyTorch is the exporter's test; ours is tests/service/test_parity.py
-    manifest = export_model(cfg, out, model=model, seed=0, validate=False, log=None)
-    return Exported(mode, out, cfg, model, manifest)
+@pytest.fixture(scope="session")
+def warp_model(export_tiny) -> TinyExport:
+    return export_tiny("warp")
 
 
 @pytest.fixture(scope="session")
-def warp_model(tmp_path_factory) -> Exported:
-    return _export(tmp_path_factory, "warp")
-
-
-@pytest.fixture(scope="session")
-def project_model(tmp_path_factory) -> Exported:
-    return _export(tmp_path_factory, "project")
+def project_model(export_tiny) -> TinyExport:
+    return export_tiny("project")
 
 
 @pytest.fixture(scope="session", params=["warp", "project"])
-def any_model(request) -> Exported:
+def any_model(request) -> TinyExport:
     return request.getfixturevalue(f"{request.param}_model")
 
 
@@ -185,7 +160,7 @@ def choose_slots(frames: list[DriveFrame], i: int, num_frames: int, spacing: flo
     return slots
 
 
-def offline_waypoints(exported: Exported, frames: list[DriveFrame], which: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+def offline_waypoints(exported: TinyExport, frames: list[DriveFrame], which: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """``ResWorld.forward`` on the k + 1 frames each of ``which`` gets -> cumulative (prior, final), (3, 6, 2)."""
     import torch
 
@@ -309,7 +284,7 @@ class Reference:
 _REFERENCES: dict[str, dict[str, Reference]] = {}
 
 
-def references_for(exported: Exported) -> dict[str, Reference]:
+def references_for(exported: TinyExport) -> dict[str, Reference]:
     """The streams of ``STREAMS`` with the offline answers of ``exported`` (computed once per mode)."""
     if exported.mode not in _REFERENCES:
         out = {}
