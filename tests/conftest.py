@@ -103,7 +103,8 @@ def export_tiny(tmp_path_factory):
 
     The exports are read only: a test that changes files copies the directory first.
     """
-    torch = pytest.importorskip("torch")
+    import torch  # a dependency of the test environment: missing, the tests fail, not skip
+
     from export.exporter import export_model
     from model.config import get_config
     from model.network import ResWorld

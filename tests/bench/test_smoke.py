@@ -17,7 +17,6 @@ from bench.suite import SECTIONS
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory, export_tiny):
-    pytest.importorskip("torch")
     from resworld.cli import main
 
     out = tmp_path_factory.mktemp("bench")

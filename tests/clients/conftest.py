@@ -20,7 +20,6 @@ API_KEY = "test-key-123"
 
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory) -> Path:
-    pytest.importorskip("torch")
     from export.exporter import export_model
     from model.config import get_config
 
