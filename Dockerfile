@@ -11,10 +11,14 @@ WORKDIR /src
 RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 COPY pyproject.toml README.md ./
 COPY resworld resworld
+COPY resworld_data resworld_data
+COPY resworld_runtime resworld_runtime
 COPY model model
 COPY export export
 COPY service service
+COPY resworld_fleet resworld_fleet
 COPY clients clients
+COPY resworld_cli resworld_cli
 COPY bench bench
 COPY weights weights
 RUN pip install --no-cache-dir '.[train,serve]' \
@@ -26,13 +30,13 @@ RUN pip install --no-cache-dir '.[train,serve]' \
 
 FROM python:3.11-slim AS runtime
 WORKDIR /app
-# only what `resworld serve` imports: no bench/ or clients/, of export/ the runtime
-# loader, of model/ the config (tests/deploy/test_dockerfile.py checks the closure)
+# the packages `resworld serve` imports, whole: the conventions, the torch-free runtime,
+# the service and the command line (tests/deploy/test_dockerfile.py checks the closure)
 COPY pyproject.toml README.md ./
 COPY resworld resworld
+COPY resworld_runtime resworld_runtime
 COPY service service
-COPY export/__init__.py export/manifest.py export/runtime.py export/device.py export/custom_ops.py export/
-COPY model/__init__.py model/config.py model/
+COPY resworld_cli resworld_cli
 RUN pip install --no-cache-dir '.[serve]' \
  && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
  && useradd --create-home --uid 10001 resworld

@@ -88,7 +88,7 @@ def make_entry(shapes: dict[str, tuple[int, ...]], t: float, rng: np.random.Gene
 
 def model_frame_ms(model_dir: Path, repeats: int = 20) -> float:
     """Median model time of one tiny frame at batch 1 (the engine, all three stages)."""
-    from export.runtime import RuntimeOptions, load_model
+    from resworld_runtime.loader import RuntimeOptions, load_model
     from service.engine import Engine, PlanJob
 
     engine = Engine(load_model(model_dir, RuntimeOptions()), max_batch_size=1)
@@ -156,9 +156,9 @@ def failover(cfg: FleetBenchConfig, log=print) -> list[dict[str, Any]]:
     import httpx
 
     from clients.sdk import frame_from_world
-    from clients.world import RenderConfig, Scene
-    from service.fleet import Fleet, FleetConfig
-    from service.process import free_port
+    from resworld_data.world import RenderConfig, Scene
+    from resworld_fleet.supervisor import Fleet, FleetConfig
+    from resworld_fleet.process import free_port
 
     info = json.loads((cfg.model_dir / "manifest.json").read_text())
     render = RenderConfig(height=int(info["image_height"]), width=int(info["image_width"]))
@@ -196,8 +196,8 @@ def replicas_throughput(cfg: FleetBenchConfig, log=print) -> list[dict[str, Any]
     from clients.loadtest import LoadConfig, prepare_scenes
     from clients.loadtest import run as run_load
     from clients.sdk import ResWorldClient
-    from service.fleet import Fleet, FleetConfig
-    from service.process import free_port
+    from resworld_fleet.supervisor import Fleet, FleetConfig
+    from resworld_fleet.process import free_port
 
     rows: list[dict[str, Any]] = []
     scenes = None
@@ -218,7 +218,7 @@ def replicas_throughput(cfg: FleetBenchConfig, log=print) -> list[dict[str, Any]
 
 
 def run(cfg: FleetBenchConfig, log=print) -> dict[str, Any]:
-    from service.fleet import RedisProcess
+    from resworld_fleet.supervisor import RedisProcess
 
     if not (cfg.model_dir / "manifest.json").is_file():
         raise FileNotFoundError(f"{cfg.model_dir / 'manifest.json'} not found: run `make export` first")

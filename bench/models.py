@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import Manifest, ManifestError, sha256_file
+from resworld_runtime.manifest import Manifest, ManifestError, sha256_file
 
 Log = Callable[[str], None]
 
@@ -133,7 +133,7 @@ def ort_runtime(
     extra: dict[str, str] | None = None,
     files: dict[str, Path] | None = None,
 ):
-    """``export.runtime.ModelRuntime`` of an export, as the service builds it.
+    """``resworld_runtime.loader.ModelRuntime`` of an export, as the service builds it.
 
     ``files`` (graph name -> ONNX file) loads only those graphs, from those files
     (quantised or converted variants with the manifest's inputs and outputs);
@@ -141,8 +141,8 @@ def ort_runtime(
     """
     import onnxruntime as ort
 
-    from export.manifest import Manifest
-    from export.runtime import ModelRuntime, RuntimeOptions, load_model, session_options
+    from resworld_runtime.manifest import Manifest
+    from resworld_runtime.loader import ModelRuntime, RuntimeOptions, load_model, session_options
 
     options = RuntimeOptions(
         intra_op_threads=threads, inter_op_threads=1, graph_optimization=graph_optimization,

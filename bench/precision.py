@@ -1,7 +1,7 @@
 """Section 6: fp32 vs int8 (static QDQ), fp16 and bf16: latency and what accuracy it costs.
 
 * **Data**: a small synthetic dataset at the model's input size
-  (``clients.world.write_dataset``, cached); its ``train`` scenes calibrate, its
+  (``resworld_data.world.write_dataset``, cached); its ``train`` scenes calibrate, its
   ``val`` scenes are held out for accuracy.
 * **int8**: ``onnxruntime.quantization.quantize_static``, QDQ format, per-channel
   int8 weights, uint8 activations, MinMax ranges from the calibration frames'
@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import GRAPH_NAMES
-from export.pipeline import plan_offline
+from resworld_runtime.manifest import GRAPH_NAMES
+from resworld_runtime.offline import plan_offline
 from export.quantize import Recipe, quantize_in_subprocess, record_feeds, render_dataset
 
 from bench.machine import cpu_flags
@@ -178,8 +178,8 @@ def _metric_summary(acc: dict[str, Any], ref: dict[str, Any] | None) -> dict[str
 def _precision_for(ctx, config: str) -> dict[str, Any]:
     import torch
 
-    from clients.world import SynthDataset
-    from model.data import SampleTable
+    from resworld_data.world import SynthDataset
+    from resworld_data.samples import SampleTable
 
     bm = ctx.model(config)
     m = bm.manifest

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import GRAPH_NAMES
+from resworld_runtime.manifest import GRAPH_NAMES
 
 from bench.report import fmt, fmt_ms, fmt_x
 from bench.timing import Timing, rate_ci, ratio
@@ -121,7 +121,7 @@ def profile_stage(
     """Kernel time per op type (ms per run) from onnxruntime's own profiler."""
     import onnxruntime as ort
 
-    from export.runtime import RuntimeOptions, session_options
+    from resworld_runtime.loader import RuntimeOptions, session_options
 
     with tempfile.TemporaryDirectory() as tmp:
         so = session_options(RuntimeOptions(intra_op_threads=threads, extra_session_config=session_config), manifest)

@@ -1,8 +1,8 @@
 """``python -m bench.serve_patched [--session-config KEY=VALUE] [--runtime FIELD=VALUE] ... -- <resworld serve args>``.
 
 Runs ``resworld serve`` with extra onnxruntime session config entries added to
-every session the service builds (``export.runtime.session_options``), and with
-``export.runtime.RuntimeOptions`` fields overridden there (``--runtime
+every session the service builds (``resworld_runtime.loader.session_options``), and with
+``resworld_runtime.loader.RuntimeOptions`` fields overridden there (``--runtime
 enable_cpu_mem_arena=false``). The benchmark uses this to measure what a setting
 would change (e.g. ``session.intra_op.allow_spinning=0``, the CPU arena) whatever
 the service's own settings wire through.
@@ -46,7 +46,7 @@ def main(argv: list[str]) -> int:
     if argv and argv[0] == "--":
         argv = argv[1:]
 
-    import export.runtime as runtime
+    import resworld_runtime.loader as runtime
 
     original = runtime.session_options
 
@@ -59,9 +59,13 @@ def main(argv: list[str]) -> int:
         return so
 
     runtime.session_options = patched
-    from resworld.cli import main as cli_main
+    import argparse
 
-    return cli_main(["serve", *argv])
+    from service import cli as serve_cli
+
+    parser = argparse.ArgumentParser(prog="resworld serve")
+    serve_cli.add_arguments(parser)
+    return int(serve_cli.run(parser.parse_args(argv)) or 0)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,11 @@
-"""The benchmark's ``resworld serve``: ``service.process.ServerProcess`` with extra onnxruntime session entries."""
+"""The benchmark's ``resworld serve``: ``resworld_fleet.process.ServerProcess`` with extra onnxruntime session entries."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
-from service.process import ServerProcess as _ServerProcess
+from resworld_fleet.process import ServerProcess as _ServerProcess
 
 
 class ServerProcess(_ServerProcess):

@@ -31,8 +31,8 @@ ENCODING_TYPES = {"json": "application/json", "msgpack": "application/msgpack"}
 
 def _world_frames(ctx, height: int, width: int, count: int, rate: str = "keyframe", seed: int = 100) -> list[Any]:
     """Rendered synthetic-world frames (cached per run)."""
-    from clients.world import RenderConfig, Scene
-    from clients.world.config import KEYFRAME_INTERVAL_S, TICK_RATE_HZ
+    from resworld_data.world import RenderConfig, Scene
+    from resworld_data.world.config import KEYFRAME_INTERVAL_S, TICK_RATE_HZ
 
     key = ("world", height, width, count, rate, seed)
     memo = ctx.memo

@@ -3,7 +3,7 @@
     python -m bench.soak --model-dir artifacts/tiny                      # 16 sessions x 10 min, then 4x capacity x 1 min
     python -m bench.soak --soak-s 20 --overload-s 10 --markdown /tmp/soak.md --json /tmp/soak.json   # a quick check
 
-Starts ``resworld serve`` itself (``service.process.ServerProcess``) on an exported
+Starts ``resworld serve`` itself (``resworld_fleet.process.ServerProcess``) on an exported
 model directory and drives it with the load tester (``clients.loadtest``):
 
 1. **soak**: ``--sessions`` closed-loop sessions for ``--soak-s`` seconds in soak
@@ -70,7 +70,7 @@ def run(cfg: SoakConfig, log=print) -> dict[str, Any]:
     from clients.loadtest import LoadConfig, prepare_scenes, report
     from clients.loadtest import run as run_load
     from clients.sdk import ResWorldClient
-    from service.process import ServerProcess
+    from resworld_fleet.process import ServerProcess
 
     if not (cfg.model_dir / "manifest.json").is_file():
         raise FileNotFoundError(f"{cfg.model_dir / 'manifest.json'} not found: run `make export` first")

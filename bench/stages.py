@@ -4,7 +4,7 @@ Both runtimes see the same inputs (the stateful per-frame feeds of one k + 1 fra
 sample, ``bench/workload.py``) and the same thread count
 (``torch.set_num_threads`` = onnxruntime ``intra_op_num_threads``). PyTorch runs
 the exporter's own stage wrappers under ``torch.inference_mode``; onnxruntime runs
-the exported graphs through ``export.runtime`` as the service does. "Per frame" is
+the exported graphs through ``resworld_runtime.loader`` as the service does. "Per frame" is
 the service's work for one new frame with its history cached.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import GRAPH_NAMES
+from resworld_runtime.manifest import GRAPH_NAMES
 
 from bench.models import ort_runtime, torch_runner
 from bench.report import fmt, fmt_ms, fmt_x

@@ -3,7 +3,7 @@
 Stateful = ``service.engine.Engine.run_batch`` on one new frame whose k history
 slots hold the :class:`service.engine.CachedFrame` s the engine itself produced for
 the previous frames (the real service path, its numpy glue included). Stateless =
-``export.pipeline.plan_offline`` on the same k + 1 frames (what the released code
+``resworld_runtime.offline.plan_offline`` on the same k + 1 frames (what the released code
 does at test time). Same onnxruntime sessions, same threads, the three timed in
 alternating rounds. Both configs in both temporal modes (official's released mode
 is project; warp is the same network with the BEV warped instead); the headline

@@ -6,10 +6,10 @@
   the k cached ones, each with its own calibration, into the current ego frame),
   and the head.
 * **stateless** (the released code at test time): all k + 1 frames through the image
-  and bev stages, then the head (``export.pipeline.plan_offline``).
+  and bev stages, then the head (``resworld_runtime.offline.plan_offline``).
 
 A :class:`FrameWorkload` holds one sample of k + 1 realistic frames
-(``export.pipeline.offline_inputs``) and the cached history features the stateful
+(``export.specs.offline_inputs``) and the cached history features the stateful
 path reads; both are computed once, before anything is timed.
 """
 
@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from export.pipeline import frame_geometry, offline_inputs, plan_offline
+from export.specs import offline_inputs
+from resworld_runtime.offline import frame_geometry, plan_offline
 
 from bench.models import RunGraph
 

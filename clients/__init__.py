@@ -2,7 +2,7 @@
 
 ``from clients import ResWorldClient`` (and every other name of ``clients.sdk``)
 works without importing torch or the synthetic world: the SDK is loaded on first
-access, so ``import clients.world`` stays numpy-only.
+access, so ``import resworld_data.world`` stays numpy-only.
 """
 
 from __future__ import annotations

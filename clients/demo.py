@@ -1,8 +1,8 @@
 """``resworld demo``: the service on the shipped model, synthetic scenes streamed to it in real time, the viewer.
 
-Starts ``resworld serve`` (:class:`service.process.ServerProcess`) on ``--model-dir``
+Starts ``resworld serve`` (:class:`resworld_fleet.process.ServerProcess`) on ``--model-dir``
 (exported first from ``weights/tiny.safetensors`` when the directory holds no model,
-as ``make export`` does), then drives synthetic scenes (``clients.world``) through it
+as ``make export`` does), then drives synthetic scenes (``resworld_data.world``) through it
 at their own clock, one session per scene, in a loop, and prints the viewer URL.
 Ctrl-C stops the stream and the server.
 """
@@ -67,7 +67,7 @@ def stream_scenes(
     """
     from clients import ResWorldClient
     from clients.sdk import frame_from_world
-    from clients.world import RenderConfig, Scene
+    from resworld_data.world import RenderConfig, Scene
 
     with ResWorldClient(url) as client:
         model = client.model()
@@ -91,7 +91,7 @@ def stream_scenes(
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.process import ServerProcess
+    from resworld_fleet.process import ServerProcess
 
     if args.scenes < 1:
         print("resworld demo: --scenes must be >= 1", file=sys.stderr)

@@ -22,7 +22,7 @@ from pathlib import Path
 import msgpack
 
 from clients.sdk.frames import frame_from_world
-from clients.world import KEYFRAME_INTERVAL_S, RenderConfig, Scene
+from resworld_data.world import KEYFRAME_INTERVAL_S, RenderConfig, Scene
 from service.schemas import PlanRequest
 
 DEFAULT_FRAME = 10

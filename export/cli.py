@@ -49,7 +49,7 @@ def _fail(code: int, message: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from export.exporter import DEFAULT_OPSET, check_arguments, export_model
-    from export.manifest import sha256_file
+    from resworld_runtime.manifest import sha256_file
     from export.validate import ExportError
     from model.config import get_config
 

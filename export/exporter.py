@@ -32,9 +32,11 @@ import torch
 from torch import nn
 
 import resworld
-from export import custom_ops, patches, specs
-from export.manifest import GRAPH_NAMES, MANIFEST_NAME, GraphSpec, Manifest, TensorSpec, conventions_for, sha256_file
-from export.pipeline import offline_inputs, plan_offline
+from export import patches, specs
+from resworld_runtime import custom_ops
+from resworld_runtime.manifest import GRAPH_NAMES, MANIFEST_NAME, GraphSpec, Manifest, TensorSpec, conventions_for, sha256_file
+from export.specs import offline_inputs
+from resworld_runtime.offline import plan_offline
 from export.rewrites import REWRITES, rewrite_model
 from export.validate import GraphExportError, ParityError, check_signature, compare_outputs, merge_errors
 from model.checkpoint import state_dict_sha256

@@ -8,7 +8,7 @@ export and restores them afterwards. Nothing in ``model/`` knows it is exported.
 ``gridsample``  no patch: ``F.grid_sample`` exports as ONNX GridSample (opset >= 16).
 ``custom``      the deformable attention core becomes one ``ai.onnx.contrib``
                 ``ResWorldDeformAttn`` node (torch custom op ``resworld::deform_attn``
-                with an ONNX translation); its kernel is ``export/custom_ops.py``.
+                with an ONNX translation); its kernel is ``resworld_runtime/custom_ops.py``.
                 The view transform and warp keep GridSample.
 ``decomposed``  both functions sample with Gather and arithmetic only (no GridSample),
                 for opsets < 16 and runtimes without GridSample.
@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export.custom_ops import DEFORM_ATTN_OP, DOMAIN
+from resworld_runtime.custom_ops import DEFORM_ATTN_OP, DOMAIN
 from model import sampling
 
 DEFORM_OPS = ("gridsample", "custom", "decomposed")
@@ -125,7 +125,7 @@ def register_onnx_schema() -> None:
         DEFORM_ATTN_OP,
         DOMAIN,
         1,
-        doc="ResWorld FGTR deformable attention core (export/custom_ops.py): bilinear, zero padding, align_corners=False.",
+        doc="ResWorld FGTR deformable attention core (resworld_runtime/custom_ops.py): bilinear, zero padding, align_corners=False.",
         inputs=[
             param("value", "T", "(B, heads, dh, H, W) per-head value maps"),
             param("locations", "T", "(B, Q, heads, P, 2) sampling locations in [0, 1], x = column"),

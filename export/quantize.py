@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import GRAPH_NAMES, Manifest, sha256_file
-from export.pipeline import RunGraph, plan_offline
+from resworld_runtime.manifest import GRAPH_NAMES, Manifest, sha256_file
+from resworld_runtime.offline import RunGraph, plan_offline
 from model.evaluate import INPUT_KEYS  # numpy-only at import
 
 QUANT_OPS = ("Conv",)
@@ -148,7 +148,7 @@ def record_feeds(run: RunGraph, config: dict[str, Any], samples: Sequence[dict[s
 
 def render_dataset(root: Path, height: int, width: int, scenes: int, frames: int, seed: int, log: Log) -> Path:
     """A synthetic dataset of ``height`` x ``width`` images (half train, half val) at ``root``; kept if there."""
-    from clients.world import RenderConfig, write_dataset
+    from resworld_data.world import RenderConfig, write_dataset
 
     if (root / "index.json").is_file():
         return root
@@ -163,8 +163,8 @@ def render_dataset(root: Path, height: int, width: int, scenes: int, frames: int
 
 def split_samples(root: Path, manifest: Manifest, options: QuantizeOptions) -> tuple[list[dict], list[dict]]:
     """Evenly spread calibration samples of ``train`` and the first held-out samples of ``val``."""
-    from clients.world import SynthDataset
-    from model.data import SampleTable
+    from resworld_data.world import SynthDataset
+    from resworld_data.samples import SampleTable
 
     dataset = SynthDataset(root)
     size = (int(dataset.index["height"]), int(dataset.index["width"]))
@@ -260,7 +260,7 @@ def quantize_model(
     log: Log = print,
 ) -> Manifest:
     """Write an int8 copy of the export in ``model_dir`` to ``out_dir``; returns its manifest."""
-    from export.runtime import RuntimeOptions, load_model
+    from resworld_runtime.loader import RuntimeOptions, load_model
 
     options = options or QuantizeOptions()
     options.check()
@@ -353,7 +353,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.manifest import ManifestError
+    from resworld_runtime.manifest import ManifestError
 
     try:
         options = QuantizeOptions(

@@ -288,9 +288,37 @@ def head_spec(cfg: Any, with_bev_future: bool = False) -> GraphExportSpec:
 
 
 def graph_specs(cfg: Any, with_bev_future: bool = False) -> dict[str, GraphExportSpec]:
-    """The three graphs in ``export.manifest.GRAPH_NAMES`` order."""
+    """The three graphs in ``resworld_runtime.manifest.GRAPH_NAMES`` order."""
     return {
         "image_stage": image_stage_spec(cfg),
         "bev_stage": bev_stage_spec(cfg),
         "head": head_spec(cfg, with_bev_future),
     }
+
+
+def offline_inputs(cfg: Any, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """k + 1 realistic frames per sample for :func:`plan_offline` and ``ResWorld.forward``.
+
+    One camera rig per sample (a fixed rig, as on a car), a distinct ego pose per
+    frame, fresh images per frame, CAN-bus rows built from the poses in the config's
+    conventions (``can_bus_rotation``, ``can_bus_wrap_yaw``).
+    """
+    t = cfg.num_frames
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran")}
+    poses, can_bus = [], []
+    rotation = getattr(cfg, "can_bus_rotation", geometry.LEGACY_CAN_BUS_ROTATION)
+    for _ in range(batch):
+        rig = camera_rig(cfg, rng)
+        for key in ("intrinsics", "cam_to_ego", "post_rot", "post_tran"):
+            out[key].append(np.broadcast_to(rig[key], (t, *rig[key].shape)).astype(np.float32))
+        out["images"].append(image_inputs(cfg, t, rng)["images"])
+        frame_poses = ego_poses(t, rng, cfg.history_spacing_s)
+        status = rng.normal(0.0, 1.0, (t, geometry.EGO_STATUS_DIMS))
+        rows = np.stack([geometry.can_bus_row(p, s, rotation) for p, s in zip(frame_poses, status)])
+        poses.append(frame_poses)
+        can_bus.append(geometry.can_bus_matrix(rows, wrap_yaw=getattr(cfg, "can_bus_wrap_yaw", True)))
+    inputs = {k: np.stack(v) for k, v in out.items()}
+    inputs["ego_to_global"] = np.stack(poses)  # float64
+    inputs["can_bus"] = np.stack(can_bus).astype(np.float32)
+    inputs["command"] = rng.integers(0, cfg.head.num_modes, batch).astype(np.int64)
+    return inputs

@@ -64,8 +64,8 @@ def parse_list(text: str, what: str, allowed: tuple[str, ...] | None = None) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    from clients.world import SynthDataset
-    from model.data import SampleTable
+    from resworld_data.world import SynthDataset
+    from resworld_data.samples import SampleTable
     from model.evaluate import evaluate, module_planner
 
     variants = parse_list(args.variants, "variants", ALL)

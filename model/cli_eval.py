@@ -33,8 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from clients.world import SynthDataset
-    from model.data import SampleTable
+    from resworld_data.world import SynthDataset
+    from resworld_data.samples import SampleTable
     from model.evaluate import evaluate, load_planner, markdown_table
 
     planner, config = load_planner(args.model, args.threads)
@@ -57,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
 def _run_nuscenes(args: argparse.Namespace, planner, config) -> int:
     import sys
 
-    from clients.nuscenes import NuScenesFormatError, NuScenesTables
-    from clients.nuscenes.samples import released_samples
+    from resworld_data.nuscenes import NuScenesFormatError, NuScenesTables
+    from resworld_data.nuscenes.samples import released_samples
     from model.evaluate import evaluate_logged
 
     if args.scene is None:

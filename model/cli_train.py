@@ -85,8 +85,8 @@ def recipe_from(args: argparse.Namespace, **overrides: Any) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from clients.world import RenderConfig, SynthDataset, write_dataset
-    from model.data import SampleTable
+    from resworld_data.world import RenderConfig, SynthDataset, write_dataset
+    from resworld_data.samples import SampleTable
     from model.evaluate import evaluate, markdown_table, torch_planner
 
     start = time.perf_counter()

@@ -36,8 +36,7 @@ CAMERA_ORDER_OFFICIAL = (
 
 # Driving command index order of the released code (VAD converter): the final GT
 # lateral position decides (x >= 2 m right, x <= -2 m left, else straight).
-# The service imports it from here: this module stays standard-library only (no torch).
-COMMANDS = ("right", "left", "straight")
+from resworld.commands import COMMANDS  # noqa: F401  (re-exported: configs name their modes by it)
 
 
 @dataclass(frozen=True)

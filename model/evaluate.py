@@ -62,8 +62,8 @@ def module_planner(model: Any) -> Planner:
 
 
 def onnx_planner(model_dir: str | Path, threads: int = 0) -> tuple[Planner, dict[str, Any]]:
-    from export.pipeline import plan_offline
-    from export.runtime import RuntimeOptions, load_model
+    from resworld_runtime.offline import plan_offline
+    from resworld_runtime.loader import RuntimeOptions, load_model
 
     runtime = load_model(model_dir, RuntimeOptions(intra_op_threads=threads))
     config = runtime.manifest.config
@@ -190,7 +190,7 @@ def evaluate_logged(
 ) -> dict[str, Any]:
     """L2 (VAD "AVG" style) of the planner on logged samples without agent boxes (nuScenes).
 
-    Samples come from ``clients.nuscenes.samples.released_samples``; every sample is
+    Samples come from ``resworld_data.nuscenes.samples.released_samples``; every sample is
     planned, the samples with all 6 future steps are scored. ``reference`` (per-sample
     cumulative waypoints, e.g. the service's plans from ``resworld replay-nuscenes
     --json``) adds their largest distance to these plans, in metres.

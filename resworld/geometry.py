@@ -213,7 +213,7 @@ def command_from_future(future_offsets: np.ndarray, threshold_m: float = 2.0) ->
 
     The rule for data without a LiDAR calibration (the synthetic world): the released
     thresholds applied to the ego origin's final lateral position. Logged nuScenes data
-    uses the LiDAR origin (``clients.nuscenes.replay.lidar_command``).
+    uses the LiDAR origin (``clients.replay.nuscenes.lidar_command``).
     """
     return command_from_lateral(float(np.sum(np.asarray(future_offsets)[:, 0])), threshold_m)
 

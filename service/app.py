@@ -29,7 +29,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
-from export.manifest import Manifest
+from resworld_runtime.manifest import Manifest
 from resworld import __version__
 from service.errors import (
     BadRequest,

@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from export.manifest import Manifest, ManifestError
+    from resworld_runtime.manifest import Manifest, ManifestError
     from service.app import create_app
     from service.settings import Settings
 

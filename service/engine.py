@@ -22,7 +22,7 @@ memory, and (``to_bytes`` / ``from_bytes``, lossless) what an external history s
 holds.
 
 The glue between the stages (take a batch item, stack histories, check finiteness)
-goes through ``export.device``: numpy by default, and with IO binding the same
+goes through ``resworld_runtime.device``: numpy by default, and with IO binding the same
 operations on the model's device, where the cached features then stay.
 """
 
@@ -40,8 +40,8 @@ from typing import Callable, ClassVar, Sequence
 
 import numpy as np
 
-from export.device import Array, DeviceArrays, HostArrays, array_nbytes, array_shape, arrays_for, to_host
-from export.runtime import ModelRuntime
+from resworld_runtime.device import Array, DeviceArrays, HostArrays, array_nbytes, array_shape, arrays_for, to_host
+from resworld_runtime.loader import ModelRuntime
 from resworld.geometry import can_bus_matrix, can_bus_row, cameras_to_current, relative_pose
 from service.errors import InternalError, Timeout, Unavailable
 
@@ -72,7 +72,7 @@ class CachedFrame:
     ego_to_global: np.ndarray  # (4, 4) float64
     can_bus_row: np.ndarray  # (18,) float64
     # warp: bev (E, Hb, Wb); project: frustum (N, C, D, Wf); float32, owned. A numpy array, or
-    # with IO binding an OrtValue on the model's device (export.device)
+    # with IO binding an OrtValue on the model's device (resworld_runtime.device)
     features: Array
     intrinsics: np.ndarray | None = None  # project mode only: (N, 3, 3)
     cam_to_ego: np.ndarray | None = None  # (N, 4, 4)
@@ -282,7 +282,7 @@ class Engine:
     """The stages of one exported model plus a batching worker thread.
 
     Args:
-        runtime: the loaded model (``export.runtime.load_model``).
+        runtime: the loaded model (``resworld_runtime.loader.load_model``).
         max_batch_size: most frames in one onnxruntime call.
         max_queue_delay_s: how long the first frame of a batch waits for more.
         max_queue_size: frames that may wait; :meth:`submit` refuses more (503).

@@ -29,8 +29,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from export.manifest import Manifest
-from export.runtime import RuntimeOptions, load_model
+from resworld_runtime.manifest import Manifest
+from resworld_runtime.loader import RuntimeOptions, load_model
 from service.engine import BatchStats, Engine, FrameInput, PlanJob, PlanOutput
 from service.errors import Conflict, InvalidInput, NotFound, PayloadTooLarge, ServiceError, Timeout, Unavailable
 from service.limits import InflightGate

@@ -26,7 +26,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 
-from model.config import COMMANDS  # index order of the model's modes; model.config is torch-free
+from resworld.commands import COMMANDS  # index order of the model's modes
 
 # 1 .. 128 of [A-Za-z0-9_.:-], not all dots ("." and ".." are path segments, not ids)
 SESSION_ID_PATTERN = r"^\.*[A-Za-z0-9_:-][A-Za-z0-9_.:-]*$"

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: see resworld/cli.py
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: see resworld_cli/__init__.py
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -90,7 +90,7 @@ class TinyExport:
     model_dir: Path
     cfg: Any  # model.config.ResWorldConfig
     model: Any  # model.network.ResWorld, eval mode, unpatched
-    manifest: Any  # export.manifest.Manifest
+    manifest: Any  # resworld_runtime.manifest.Manifest
 
     @property
     def cameras(self) -> list[str]:

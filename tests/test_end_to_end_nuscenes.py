@@ -13,7 +13,7 @@ import json
 
 import pytest
 
-from tests.clients.nuscenes_fixture import SCENE_NAME, Drive, lidar_lateral, write_fixture
+from tests.data.nuscenes_fixture import SCENE_NAME, Drive, lidar_lateral, write_fixture
 
 NUM_SAMPLES = 8
 
@@ -38,8 +38,8 @@ def test_released_checkpoint_plans_through_the_service_as_offline(tmp_path):
     from model.checkpoint import load_checkpoint
     from model.config import get_config
     from model.network import ResWorld
-    from resworld.cli import main
-    from service.process import ServerProcess
+    from resworld_cli import main
+    from resworld_fleet.process import ServerProcess
 
     cfg = released_small_config()
     torch.manual_seed(0)

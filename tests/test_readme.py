@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from service.process import ServerProcess
+from resworld_fleet.process import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

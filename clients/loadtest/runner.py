@@ -1,7 +1,7 @@
 """perf_analyzer-style load generation against a running ResWorld service.
 
 A run is a sweep of *levels* (concurrency values, or request rates). Each level
-opens fresh sessions, each streaming its own synthetic scene (``clients.world``,
+opens fresh sessions, each streaming its own synthetic scene (``resworld_data.world``,
 rendered and JPEG/PNG-encoded before anything is measured), and drives them in one
 of three ways:
 
@@ -285,11 +285,11 @@ def prepare_scenes(
 ) -> list[SceneFrames]:
     """Render ``count`` scenes at the model's input size and encode their images (not measured).
 
-    ``world``: a ``clients.world.WorldConfig`` (default ``WorldConfig()``); scene ``i`` is seeded
+    ``world``: a ``resworld_data.world.WorldConfig`` (default ``WorldConfig()``); scene ``i`` is seeded
     ``(cfg.world_seed, i)``.
     """
-    from clients.world import RenderConfig, Scene
-    from clients.world.config import KEYFRAME_INTERVAL_S, TICK_RATE_HZ
+    from resworld_data.world import RenderConfig, Scene
+    from resworld_data.world.config import KEYFRAME_INTERVAL_S, TICK_RATE_HZ
 
     render = RenderConfig(height=info.image_height, width=info.image_width)
     rate = cfg.stream_rate

@@ -181,7 +181,7 @@ def frame_from_world(
     timestamp: float | None = None,
     reset: bool = False,
 ) -> PlanFrame | StreamFrame:
-    """A synthetic-world frame (:class:`clients.world.Frame`) as a request frame.
+    """A synthetic-world frame (:class:`resworld_data.world.Frame`) as a request frame.
 
     The world renders at network size with identity ``post_rot``/zero ``post_tran``;
     the command is the one the world derived from its ground-truth future. Duck-typed,

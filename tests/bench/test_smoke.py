@@ -17,7 +17,7 @@ from bench.suite import SECTIONS
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory, export_tiny):
-    from resworld.cli import main
+    from resworld_cli import main
 
     out = tmp_path_factory.mktemp("bench")
     json_path, md_path = out / "bench.json", out / "BENCHMARKS.md"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from service.process import ServerProcess
+from resworld_fleet.process import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 API_KEY = "test-key-123"
@@ -48,7 +48,7 @@ def model_info(server):
 @pytest.fixture(scope="session")
 def world_frames(model_info):
     """12 Hz frames of one small synthetic scene at the model's input size."""
-    from clients.world import RenderConfig, Scene, WorldConfig
+    from resworld_data.world import RenderConfig, Scene, WorldConfig
 
     small = WorldConfig(grid_size=(3, 3), num_vehicles=14, num_parked=8, num_pedestrians=12, warmup_s=3.0)
     scene = Scene.generate(0, config=small, duration_s=1.5)

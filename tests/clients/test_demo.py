@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 
 from clients.demo import stream_scenes
-from service.process import ServerProcess
+from resworld_fleet.process import ServerProcess
 
 
 class FakeTime:

@@ -261,7 +261,7 @@ def test_budget_caps_requests_and_time():
 
 @pytest.fixture(scope="module")
 def scenes(server, model_info):
-    from clients.world import WorldConfig
+    from resworld_data.world import WorldConfig
 
     small = WorldConfig(grid_size=(3, 3), num_vehicles=14, num_parked=8, num_pedestrians=12, warmup_s=3.0)
     cfg = LoadConfig(url=server.url, scene_frames=12)
@@ -386,7 +386,7 @@ def test_failures_are_recorded_not_raised(server, scenes, transport):
 
 
 def test_cli_writes_table_json_and_csv(server, tmp_path, capsys):
-    from resworld.cli import main
+    from resworld_cli import main
 
     out_json, out_csv = tmp_path / "run.json", tmp_path / "run.csv"
     rc = main([
@@ -402,7 +402,7 @@ def test_cli_writes_table_json_and_csv(server, tmp_path, capsys):
 
 
 def test_cli_refuses_remote_targets(capsys):
-    from resworld.cli import main
+    from resworld_cli import main
 
     assert main(["loadtest", "--url", "http://192.0.2.1:8000"]) == 2
     assert "allow-remote" in capsys.readouterr().err

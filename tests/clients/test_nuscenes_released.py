@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.nuscenes import NuScenesTables, resize_crop, scene_frames
-from clients.nuscenes.samples import released_samples
-from export.manifest import Manifest, ManifestError
+from clients.replay import scene_frames
+from resworld_data.nuscenes import NuScenesTables, resize_crop
+from resworld_data.nuscenes.samples import released_samples
+from resworld_runtime.manifest import Manifest, ManifestError
 from model.config import get_config
 from resworld.geometry import can_bus_row, command_from_future
 from service.validation import InputSpec, prepare_frame
-from tests.clients.nuscenes_fixture import CAMERAS, SCENE_NAME, T0_US, Drive, lidar_lateral, rotation_from_quaternion, write_fixture
+from tests.data.nuscenes_fixture import CAMERAS, SCENE_NAME, T0_US, Drive, lidar_lateral, rotation_from_quaternion, write_fixture
 
 HW = (96, 256)
 INFO = SimpleNamespace(cameras=CAMERAS, image_height=HW[0], image_width=HW[1])  # what scene_frames reads of ModelInfo
@@ -54,7 +55,7 @@ def test_released_orientation_is_w_four_times_with_the_logged_sign():
 
 def test_every_builder_honours_the_convention():
     from export import specs
-    from export.pipeline import offline_inputs
+    from export.specs import offline_inputs
 
     rng = np.random.default_rng(0)
     released, ours = get_config("official").replace(num_frames=2), get_config("tiny")

@@ -8,22 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from clients.nuscenes import (
-    NuScenesFormatError,
-    NuScenesTables,
-    can_bus_ego_status,
-    future_offsets,
-    l2_by_horizon,
-    quaternion_matrix,
-    replay,
-    resize_crop,
-    scene_frames,
-)
-from clients.nuscenes.tables import transform
+from clients.replay import l2_by_horizon, replay, scene_frames
+from resworld_data.nuscenes import NuScenesFormatError, NuScenesTables, can_bus_ego_status, future_offsets, quaternion_matrix, resize_crop
+from resworld_data.nuscenes.tables import transform
 from clients.sdk import APIError, ResWorldClient
 from resworld.geometry import command_from_future, rigid_inverse
 from tests.clients.conftest import API_KEY
-from tests.clients.nuscenes_fixture import CAMERAS, SCENE_NAME, T0_US, Drive, write_fixture
+from tests.data.nuscenes_fixture import CAMERAS, SCENE_NAME, T0_US, Drive, write_fixture
 
 NUM_SAMPLES = 8
 
@@ -160,7 +151,7 @@ def test_sharp_turn_commands_left(tmp_path, model_info):
 
 
 def test_cli_replays_the_fixture_and_prints_l2(server, fixture, tmp_path, capsys):
-    from resworld.cli import main
+    from resworld_cli import main
 
     out = tmp_path / "replay.json"
     rc = main(["replay-nuscenes", "--dataroot", str(fixture.root), "--version", fixture.version, "--scene", SCENE_NAME,
@@ -191,7 +182,7 @@ def test_websocket_replay_equals_http(server, tables):
 
 
 def test_cli_lists_scenes(fixture, capsys):
-    from resworld.cli import main
+    from resworld_cli import main
 
     assert main(["replay-nuscenes", "--dataroot", str(fixture.root)]) == 0
     assert capsys.readouterr().out.split() == [SCENE_NAME]

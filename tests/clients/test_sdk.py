@@ -331,7 +331,7 @@ def test_frame_from_world(world_frames):
 def test_clients_package_imports_neither_torch_nor_the_world():
     code = (
         "import sys, clients; clients.ResWorldClient; clients.frame_from_world; "
-        "assert 'torch' not in sys.modules, 'torch'; assert 'clients.world' not in sys.modules, 'world'; "
-        "import clients.loadtest, clients.nuscenes; assert 'torch' not in sys.modules"
+        "assert 'torch' not in sys.modules, 'torch'; assert 'resworld_data.world' not in sys.modules, 'world'; "
+        "import clients.loadtest, clients.replay; assert 'torch' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

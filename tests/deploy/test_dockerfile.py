@@ -11,11 +11,11 @@ import shlex
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-FIRST_PARTY = ("resworld", "service", "export", "model", "clients", "bench")
+FIRST_PARTY = ("resworld", "resworld_data", "resworld_runtime", "model", "export", "service", "resworld_fleet", "clients", "resworld_cli", "bench")
 TRAINING_ONLY = ("torch", "torchvision", "onnx", "onnxscript", "safetensors", "matplotlib", "tqdm")
-# modules the CPU runtime image leaves out on purpose: they need the serve-gpu extra (onnx), and
-# only io_binding (a device provider) reaches them
-GPU_ONLY = ("export.device_graphs",)
+# modules the CPU runtime image carries but never imports: they need the serve-gpu extra (onnx),
+# and only io_binding (a device provider) reaches them
+GPU_ONLY = ("resworld_runtime.device_graphs",)
 
 
 def _stages() -> dict[str, list[str]]:
@@ -85,11 +85,13 @@ def test_runtime_stage_copies_no_training_code():
     runtime = _stages()["runtime"]
     sources = _copied_sources(runtime)
     assert sources, "the runtime stage copies the service"
-    tops = {Path(s).parts[0] for s in sources}
-    assert not tops & {"bench", "clients", "weights"}, sources
-    # whole model/ or export/ would bring the network and the exporter (torch) along
-    assert not {"model", "model/", "export", "export/"} & set(sources), sources
+    packages = [s.rstrip("/") for s in sources if s not in ("pyproject.toml", "README.md")]
+    # whole packages, never a list of files picked out of one
+    assert all((ROOT / s).is_dir() and (ROOT / s / "__init__.py").is_file() and "/" not in s for s in packages), sources
+    assert not set(packages) & {"bench", "clients", "weights", "model", "export", "resworld_data", "resworld_fleet"}, sources
     for module, path in _python_files(sources).items():
+        if module in GPU_ONLY:
+            continue
         bad = sorted(m for m in _imports(path) if m.split(".")[0] in TRAINING_ONLY)
         assert not bad, f"{path.relative_to(ROOT)} (copied into the runtime image) imports {bad}"
 
@@ -100,10 +102,9 @@ def test_runtime_stage_copies_every_module_the_service_imports():
         for imported in _imports(path):
             if imported.split(".")[0] not in FIRST_PARTY:
                 continue
-            # `from export import custom_ops` names a module, `from export.manifest import X` a name in one
+            # `from resworld_runtime import custom_ops` names a module, `from resworld_runtime.manifest import X` a name in one
             candidates = [imported, imported.rsplit(".", 1)[0]]
             if any(c in GPU_ONLY for c in candidates):
-                assert imported not in copied
                 continue
             assert any(c in copied for c in candidates), f"{path.relative_to(ROOT)} imports {imported}, which the runtime image lacks"
 

@@ -11,8 +11,8 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from clients import ResWorldClient
 from clients.sdk import frame_from_world
-from clients.world import RenderConfig, Scene
-from service.process import ServerProcess
+from resworld_data.world import RenderConfig, Scene
+from resworld_fleet.process import ServerProcess
 from tests.service.conftest import SERVER_SETTINGS, warp_model  # noqa: F401  (a fixture: a tiny export)
 
 DASHBOARD = Path(__file__).resolve().parents[2] / "deploy" / "grafana" / "resworld.json"

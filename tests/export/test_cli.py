@@ -11,12 +11,12 @@ import pytest
 import torch
 
 from export import specs
-from export.manifest import MANIFEST_NAME, sha256_file
-from export.runtime import load_model
+from resworld_runtime.manifest import MANIFEST_NAME, sha256_file
+from resworld_runtime.loader import load_model
 from model.checkpoint import load_checkpoint, save_checkpoint, state_dict_sha256
 from model.config import get_config
 from model.network import ResWorld
-from resworld.cli import main
+from resworld_cli import main
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,10 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from export import custom_ops, specs
-from export.manifest import GRAPH_NAMES, MANIFEST_NAME, HashMismatchError, Manifest, ManifestError, sha256_file
-from export.runtime import RuntimeOptions, load_model
+from export import specs
+from resworld_runtime import custom_ops
+from resworld_runtime.manifest import GRAPH_NAMES, MANIFEST_NAME, HashMismatchError, Manifest, ManifestError, sha256_file
+from resworld_runtime.loader import RuntimeOptions, load_model
 from model.checkpoint import state_dict_sha256
 from model.config import ResWorldConfig
 
@@ -122,7 +123,7 @@ def test_graph_names_are_the_manifest_keys(tiny_export):
 
 
 def test_session_options_turn_spinning_off_unless_asked():
-    from export.runtime import session_options
+    from resworld_runtime.loader import session_options
 
     def spin(options):
         so = session_options(options)

@@ -13,8 +13,8 @@ import time
 import torch
 
 from export.exporter import export_model
-from export.manifest import sha256_file
-from export.runtime import load_model
+from resworld_runtime.manifest import sha256_file
+from resworld_runtime.loader import load_model
 from model.checkpoint import convert_authors_checkpoint, load_checkpoint, state_dict_sha256
 from model.config import get_config
 from model.network import ResWorld

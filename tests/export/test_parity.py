@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from export import specs
-from export.custom_ops import DEFORM_ATTN_OP, DOMAIN
+from resworld_runtime.custom_ops import DEFORM_ATTN_OP, DOMAIN
 from export.exporter import stage_module
-from export.manifest import GRAPH_NAMES
-from export.runtime import load_model
+from resworld_runtime.manifest import GRAPH_NAMES
+from resworld_runtime.loader import load_model
 
 DEFORM_OPS = ["gridsample", "custom", "decomposed"]
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from export import custom_ops, patches
+from export import patches
+from resworld_runtime import custom_ops
 from export.exporter import _known_warnings_filtered
 from model import sampling
 from model.config import get_config

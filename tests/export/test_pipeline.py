@@ -2,7 +2,7 @@
 
 Inputs: k + 1 frames per sample with distinct ego poses; ``cam_to_target`` and
 ``frame_to_current`` come from ``resworld/geometry.py`` (numpy, float64), as the
-service computes them (``export/pipeline.py``).
+service computes them (``resworld_runtime/offline.py``).
 """
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from export.pipeline import frame_geometry, offline_inputs, plan_offline
-from export.runtime import load_model
+from export.specs import offline_inputs
+from resworld_runtime.offline import frame_geometry, plan_offline
+from resworld_runtime.loader import load_model
 from resworld.geometry import check_rigid, relative_pose
 
 

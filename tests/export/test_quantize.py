@@ -9,9 +9,9 @@ import numpy as np
 import onnx
 import pytest
 
-from export.manifest import GRAPH_NAMES, Manifest, sha256_file
+from resworld_runtime.manifest import GRAPH_NAMES, Manifest, sha256_file
 from export.quantize import QuantizeOptions, Recipe, quantize_model, render_dataset
-from export.runtime import RuntimeOptions, load_model
+from resworld_runtime.loader import RuntimeOptions, load_model
 
 SMALL = QuantizeOptions(calibration_samples=2, held_out_samples=2, scenes=2, frames_per_scene=8, threads=1)
 
@@ -63,7 +63,7 @@ def test_the_new_manifest_verifies_and_records_recipe_and_cost(tiny_export, int8
 
 
 def test_int8_plans_close_to_fp32_on_new_inputs(tiny_export, int8_export):
-    from export.pipeline import plan_offline
+    from resworld_runtime.offline import plan_offline
     from tests.conftest import make_inputs
 
     out, _ = int8_export
@@ -112,7 +112,7 @@ def test_refusals_name_the_problem(tiny_export, int8_export, dataset, tmp_path):
 
 
 def test_cli_exit_codes(tiny_export, tmp_path):
-    from resworld.cli import main
+    from resworld_cli import main
 
     assert main(["quantize", "--model-dir", str(tiny_export.model_dir), "--out", str(tmp_path / "o"), "--graphs", "nope"]) == 2
     assert main(["quantize", "--model-dir", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2

@@ -26,8 +26,8 @@ except ImportError:
     pass
 
 import numpy as np
-from export.runtime import RuntimeOptions, load_model
-from export.pipeline import plan_offline
+from resworld_runtime.loader import RuntimeOptions, load_model
+from resworld_runtime.offline import plan_offline
 
 def feeds_for(graph, batch, rng):
     feeds = {}

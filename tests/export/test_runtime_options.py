@@ -11,7 +11,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from export.runtime import RuntimeOptions, load_model, session_options
+from resworld_runtime.loader import RuntimeOptions, load_model, session_options
 
 
 @pytest.mark.parametrize(
@@ -56,7 +56,7 @@ def test_cpu_arena_settings_reach_the_session_options():
 def test_a_session_without_arena_or_with_the_shared_arena_computes_the_same(tiny_export):
     from tests.conftest import make_inputs
 
-    from export.pipeline import plan_offline
+    from resworld_runtime.offline import plan_offline
 
     inputs = make_inputs(tiny_export.cfg, batch=1, seed=3)
     plans = []
@@ -140,7 +140,7 @@ def test_a_stream_with_device_history_plans_as_the_host_path(export_tiny, mode):
 
 
 def test_device_operations_match_numpy():
-    from export.device import DeviceArrays, HostArrays
+    from resworld_runtime.device import DeviceArrays, HostArrays
 
     rng = np.random.default_rng(0)
     batch = rng.standard_normal((3, 4, 5, 6)).astype(np.float32)
@@ -162,7 +162,7 @@ def test_device_operations_match_numpy():
 def test_a_non_finite_device_feature_is_caught_without_copying_it_back(export_tiny, monkeypatch):
     from bench.stateful import frame_input
     from bench.workload import build_workload
-    from export.device import DeviceArrays
+    from resworld_runtime.device import DeviceArrays
     from service.engine import Engine, PlanJob
 
     exp = export_tiny("warp", "gridsample")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from export import specs
-from export.manifest import GRAPH_NAMES
+from resworld_runtime.manifest import GRAPH_NAMES
 from model.config import get_config
 from resworld.geometry import check_rigid
 

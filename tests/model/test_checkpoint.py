@@ -162,7 +162,7 @@ def test_load_lists_every_missing_unexpected_and_misshaped_key(tmp_path):
 
 def test_model_info_cli_json():
     out = subprocess.run(
-        [sys.executable, "-m", "resworld.cli", "model-info", "--config", "tiny", "--json"],
+        [sys.executable, "-m", "resworld_cli", "model-info", "--config", "tiny", "--json"],
         capture_output=True, text=True, check=True,
     )  # fmt: skip
     info = json.loads(out.stdout)

@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from clients.world import RenderConfig, SynthDataset, write_dataset
+from resworld_data.world import RenderConfig, SynthDataset, write_dataset
 from model.checkpoint import save_checkpoint
-from model.data import SampleTable
+from resworld_data.samples import SampleTable
 from model.evaluate import INPUT_KEYS, evaluate, load_planner, markdown_table, refinement_gain, refinement_interval
 
 
@@ -49,7 +49,7 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
     root, _ = small_world
     out = tmp_path / "eval.json"
     subprocess.run(
-        [sys.executable, "-m", "resworld.cli", "eval", "--model", str(root / "onnx"), "--data", str(root / "data"),
+        [sys.executable, "-m", "resworld_cli", "eval", "--model", str(root / "onnx"), "--data", str(root / "data"),
          "--split", "all", "--json", str(out)],
         check=True, capture_output=True, text=True,
     )  # fmt: skip
@@ -67,7 +67,7 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
 
 def test_ablation_cli_trains_each_variant_per_seed_and_tabulates_mean_and_spread(small_world, tmp_path):
     root, _ = small_world
-    command = [sys.executable, "-m", "resworld.cli", "ablation", "--data", str(root / "data"), "--out", str(tmp_path),
+    command = [sys.executable, "-m", "resworld_cli", "ablation", "--data", str(root / "data"), "--out", str(tmp_path),
                "--steps", "1", "--batch-size", "2", "--variants", "baseline,full+future", "--seeds", "0,1", "--threads", "1"]
     subprocess.run(command, check=True, capture_output=True, text=True)
     result = json.loads((tmp_path / "ablation.json").read_text())
@@ -155,7 +155,7 @@ def test_refinement_interval_resamples_whole_scenes():
 def test_train_cli_runs_future_supervision_resumes_and_refuses_another_recipe(small_world, tmp_path):
     root, _ = small_world
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "resworld.cli", "train", "--data", str(root / "data"), "--out", str(out),
+    cmd = [sys.executable, "-m", "resworld_cli", "train", "--data", str(root / "data"), "--out", str(out),
            "--steps", "3", "--batch-size", "2", "--future-supervision", "--log-every", "1",
            "--eval-every", "2", "--eval-samples", "3", "--threads", "2"]  # fmt: skip
     first = subprocess.run(cmd, check=True, capture_output=True, text=True)

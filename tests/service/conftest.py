@@ -253,7 +253,7 @@ def metric(client, name: str, **labels: str) -> float | None:
     return None
 
 
-# what ``service.process.ServerProcess`` gets from these tests: two onnxruntime threads (two cores here)
+# what ``resworld_fleet.process.ServerProcess`` gets from these tests: two onnxruntime threads (two cores here)
 SERVER_SETTINGS = {"RESWORLD_INTRA_OP_THREADS": "2"}
 
 

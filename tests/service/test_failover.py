@@ -22,9 +22,9 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from service.fleet import Fleet, FleetConfig, RedisProcess
-from service.process import free_port
-from service.router import MissingProgram
+from resworld_fleet.supervisor import Fleet, FleetConfig, RedisProcess
+from resworld_fleet.process import free_port
+from resworld_fleet.router import MissingProgram
 from tests.service.conftest import SERVER_SETTINGS, assert_matches_offline, frame_json
 
 REPLICA = {**SERVER_SETTINGS, "RESWORLD_INTRA_OP_THREADS": "1", "RESWORLD_MAX_BATCH_SIZE": "2", "RESWORLD_SWEEP_INTERVAL_S": "0.2"}

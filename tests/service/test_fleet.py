@@ -14,10 +14,10 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from service import fleet as fleet_module
-from service.fleet import FleetConfig
-from service.process import ROOT, free_port
-from service.router import MissingProgram, find_program
+from resworld_fleet import supervisor as fleet_module
+from resworld_fleet.supervisor import FleetConfig
+from resworld_fleet.process import ROOT, free_port
+from resworld_fleet.router import MissingProgram, find_program
 from tests.service.conftest import drive, frame_json
 
 
@@ -69,7 +69,7 @@ def test_fleet_runs_routes_survives_a_replica_and_stops_every_child(tmp_path, pr
     state_file = tmp_path / "fleet.json"
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="1", RESWORLD_DECODE_THREADS="1")
-    cmd = [sys.executable, "-m", "resworld.cli", "fleet", "--model-dir", str(warp_model.model_dir),
+    cmd = [sys.executable, "-m", "resworld_cli", "fleet", "--model-dir", str(warp_model.model_dir),
            "--replicas", "2", "--port", str(port), "--state-file", str(state_file)]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

@@ -21,7 +21,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from service.process import ServerProcess
+from resworld_fleet.process import ServerProcess
 from tests.service.conftest import SERVER_SETTINGS, drive, frame_json, frame_msgpack
 
 HARDENING = {

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from service.process import ServerProcess
+from resworld_fleet.process import ServerProcess
 from tests.service.conftest import SERVER_SETTINGS
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")

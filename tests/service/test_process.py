@@ -1,4 +1,4 @@
-"""``service.process.ServerProcess``: the real ``resworld serve`` the tests and the benchmark start."""
+"""``resworld_fleet.process.ServerProcess``: the real ``resworld serve`` the tests and the benchmark start."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import sys
 import httpx
 import pytest
 
-from service.process import ServerProcess
+from resworld_fleet.process import ServerProcess
 from tests.service.conftest import ROOT, SERVER_SETTINGS
 
 
 def test_imports_neither_torch_nor_a_web_framework():
-    code = "import sys, service.process; assert not {'torch', 'fastapi', 'starlette', 'onnxruntime'} & {m.split('.')[0] for m in sys.modules}"
+    code = "import sys, resworld_fleet.process; assert not {'torch', 'fastapi', 'starlette', 'onnxruntime'} & {m.split('.')[0] for m in sys.modules}"
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=60, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
 
 

@@ -1,4 +1,4 @@
-"""The session router (service/router.py): a real nginx in front of stand-in replicas.
+"""The session router (resworld_fleet/router.py): a real nginx in front of stand-in replicas.
 
 The stand-ins are tiny HTTP servers that answer every request with their own name,
 so a test can see which replica nginx chose; the fleet test (test_fleet.py) puts the
@@ -17,8 +17,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.router import MissingProgram, Nginx, RouterConfig, find_program, nginx_conf, worker_user
-from service.process import free_port
+from resworld_fleet.router import MissingProgram, Nginx, RouterConfig, find_program, nginx_conf, worker_user
+from resworld_fleet.process import free_port
 
 SESSIONS = [f"drive-{i:03d}" for i in range(48)]
 

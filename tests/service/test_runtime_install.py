@@ -11,7 +11,7 @@ import tomllib
 import urllib.request
 from pathlib import Path
 
-from service.process import free_port
+from resworld_fleet.process import free_port
 from tests.service.conftest import ROOT
 
 

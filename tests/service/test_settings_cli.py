@@ -8,7 +8,7 @@ import sys
 import pytest
 from pydantic import ValidationError
 
-from resworld.cli import SUBCOMMANDS
+from resworld_cli import SUBCOMMANDS
 from service.settings import Settings
 from tests.service.conftest import ROOT
 
@@ -38,7 +38,7 @@ def test_serve_is_a_subcommand():
 
 def test_serve_refuses_a_bad_model_dir(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "resworld.cli", "serve", "--model-dir", str(tmp_path)],
+        [sys.executable, "-m", "resworld_cli", "serve", "--model-dir", str(tmp_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=60, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
     )
     assert out.returncode == 2 and "manifest.json" in out.stderr

@@ -14,7 +14,7 @@ import pytest
 
 from resworld.geometry import can_bus_row
 from service.engine import CachedFrame
-from service.process import free_port
+from resworld_fleet.process import free_port
 from service.schemas import FrameResult
 from service.sessions import History, HistoryPolicy, Replay
 from service.store import LocalHistoryStore, RedisHistoryStore, StoreConflict, StoreError, StoreHealth, open_store
@@ -26,8 +26,8 @@ POLICY = HistoryPolicy(num_frames=3, spacing_s=0.5, tolerance_s=0.15, max_frames
 @pytest.fixture(scope="module")
 def redis_server(tmp_path_factory):
     """A throwaway redis-server (the fleet's own launcher): no persistence, loopback only."""
-    from service.fleet import RedisProcess
-    from service.router import MissingProgram
+    from resworld_fleet.supervisor import RedisProcess
+    from resworld_fleet.router import MissingProgram
 
     try:
         server = RedisProcess(tmp_path_factory.mktemp("redis"))

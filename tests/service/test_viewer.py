@@ -19,8 +19,8 @@ import pytest
 
 from clients import ResWorldClient
 from clients.sdk import frame_from_world
-from clients.world import RenderConfig, Scene
-from service.process import ServerProcess
+from resworld_data.world import RenderConfig, Scene
+from resworld_fleet.process import ServerProcess
 from tests.service.conftest import SERVER_SETTINGS
 
 CHROMIUM = Path("/usr/bin/chromium")

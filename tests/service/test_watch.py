@@ -128,7 +128,7 @@ def test_thumbnail_halves_a_tiny_image_and_is_a_jpeg():
 
 
 def test_engine_heatmap_only_when_wanted_and_equal_to_the_bev_norm(any_model):
-    from export.runtime import load_model
+    from resworld_runtime.loader import load_model
     from service.engine import Engine, PlanJob
 
     engine = Engine(load_model(any_model.model_dir))

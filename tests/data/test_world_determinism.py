@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.world import RenderConfig, Scene, SynthDataset, WorldConfig
-from resworld import cli
+from resworld_data.world import RenderConfig, Scene, SynthDataset, WorldConfig
+import resworld_cli as cli
 
 HEIGHT, WIDTH = 24, 64
 SEED = 5

@@ -17,7 +17,7 @@ from resworld.geometry import can_bus_matrix, can_bus_row, check_can_bus_rotatio
 
 
 class SampleTable(Sequence):
-    """Samples of one split of a :class:`clients.world.SynthDataset`.
+    """Samples of one split of a :class:`resworld_data.world.SynthDataset`.
 
     Args:
         dataset: an opened ``SynthDataset``.

@@ -1,4 +1,4 @@
-"""Time scene generation and rendering: ``python -m clients.world.timing``.
+"""Time scene generation and rendering: ``python -m resworld_data.world.timing``.
 
 Prints a fixed-width table (median and p90 over the timed frames, warm-up excluded)
 and, with ``--json``, the same numbers as JSON. The numbers in
@@ -51,7 +51,7 @@ def measure(seed: int = 0, frames: int = 20, sizes: tuple[tuple[int, int], ...] 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m clients.world.timing", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m resworld_data.world.timing", description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--json", action="store_true", help="also print the numbers as JSON")

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from export.manifest import GRAPH_NAMES, Manifest, ManifestError
+from resworld_runtime.manifest import GRAPH_NAMES, Manifest, ManifestError
 
 ARENA_EXTEND_STRATEGIES = {"next_power_of_two": "kNextPowerOfTwo", "same_as_requested": "kSameAsRequested"}
 # provider -> the OrtValue device type its outputs live on (IO binding)
@@ -151,7 +151,7 @@ def _register_cpu_arena(strategy: str) -> None:
 
 def register_custom_ops(so: ort.SessionOptions, custom_ops: dict[str, Any]) -> None:
     """Register the kernels a manifest's ``custom_ops`` entry names."""
-    from export import custom_ops as kernels  # torch-free; imported only when needed
+    from resworld_runtime import custom_ops as kernels  # torch-free; imported only when needed
 
     kernels.register(so, custom_ops)
 

@@ -39,8 +39,8 @@ def run(args: argparse.Namespace) -> int:
 
     from clients.sdk import APIError, ResWorldClient
 
-    from .replay import replay
-    from .tables import NuScenesFormatError, NuScenesTables
+    from .nuscenes import replay
+    from resworld_data.nuscenes import NuScenesFormatError, NuScenesTables
 
     try:
         tables = NuScenesTables(args.dataroot, args.version)

@@ -21,13 +21,13 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("model.cli_eval", "open-loop L2 and collision rate of a checkpoint or exported model"),
     "export": ("export.cli", "export a model to ONNX stage graphs with a manifest"),
     "quantize": ("export.quantize", "write an int8 (static QDQ) copy of an export, calibrated on synthetic frames"),
-    "synth": ("clients.world.cli", "generate a synthetic driving dataset"),
+    "synth": ("resworld_data.world.cli", "generate a synthetic driving dataset"),
     "serve": ("service.cli", "serve an exported model over HTTP and websocket"),
-    "fleet": ("service.fleet", "run a store, N replicas and a session-hashing nginx router on this machine"),
+    "fleet": ("resworld_fleet.supervisor", "run a store, N replicas and a session-hashing nginx router on this machine"),
     "demo": ("clients.demo", "serve the shipped model, stream synthetic scenes to it live, print the viewer URL"),
     "example-request": ("clients.example", "write a POST /v1/plan body for one synthetic frame"),
     "loadtest": ("clients.loadtest.cli", "perf_analyzer-style load test of a running service"),
-    "replay-nuscenes": ("clients.nuscenes.cli", "stream a nuScenes scene to the service and report L2"),
+    "replay-nuscenes": ("clients.replay.cli", "stream a nuScenes scene to the service and report L2"),
     "bench": ("bench.cli", "run the benchmark suite and write docs/BENCHMARKS.md"),
 }
 

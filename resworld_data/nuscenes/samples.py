@@ -1,6 +1,6 @@
 """The released pipeline's test inputs for a nuScenes scene, offline (no service).
 
-The same per-sample inputs the replay sends (:func:`clients.nuscenes.replay.keyframe_inputs`),
+The same per-sample inputs the replay sends (:func:`clients.replay.nuscenes.keyframe_inputs`),
 stacked over [t, t-1, t-2] as the released dataset does (reference section 3.1: the
 previous keyframes of the scene; the current sample stands in where the scene has
 none), with the CAN-bus matrix in the model's conventions (reference section 3.5):
@@ -24,7 +24,7 @@ import numpy as np
 
 from resworld.geometry import can_bus_matrix, can_bus_row, pose_from_record
 
-from .replay import KeyframeInputs, keyframe_inputs
+from .keyframes import KeyframeInputs, keyframe_inputs
 from .tables import NuScenesTables
 
 

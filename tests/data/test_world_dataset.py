@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.world import DatasetFormatError, Scene, SynthDataset, write_dataset
-from resworld import cli
+from resworld_data.world import DatasetFormatError, Scene, SynthDataset, write_dataset
+import resworld_cli as cli
 
 from .world_helpers import SMALL_WORLD, TINY_RENDER
 
@@ -123,9 +123,9 @@ class Blocker(importlib.abc.MetaPathFinder):
             raise ImportError(f"{name} is blocked in this test")
         return None
 sys.meta_path.insert(0, Blocker())
-import clients.world as w
-from clients.world import cli
-from resworld.cli import main
+import resworld_data.world as w
+from resworld_data.world import cli
+from resworld_cli import main
 cfg = w.WorldConfig(grid_size=(2, 2), num_vehicles=2, num_parked=2, num_pedestrians=2, warmup_s=0.5)
 frame = w.Scene.generate(0, cfg, duration_s=1.0).frame(1, render=w.RenderConfig(height=16, width=44))
 assert frame.images.shape == (6, 16, 44, 3)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.world import Boxes, CameraRig, Renderer, RenderConfig, nominal_intrinsics, scale_intrinsics
-from clients.world.population import STYLE_VEHICLE
+from resworld_data.world import Boxes, CameraRig, Renderer, RenderConfig, nominal_intrinsics, scale_intrinsics
+from resworld_data.world.population import STYLE_VEHICLE
 from resworld.geometry import rigid_inverse
 
 RENDER = RenderConfig(height=64, width=176)

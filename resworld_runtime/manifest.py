@@ -18,7 +18,7 @@ from typing import Any
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 GRAPH_NAMES = ("image_stage", "bev_stage", "head")
-# onnxruntime-extensions registers Python ops in this fixed domain (export/custom_ops.py)
+# onnxruntime-extensions registers Python ops in this fixed domain (resworld_runtime/custom_ops.py)
 CUSTOM_DOMAIN = "ai.onnx.contrib"
 
 CONVENTIONS = {

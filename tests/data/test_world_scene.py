@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.world import (
+from resworld_data.world import (
     AGENT_PEDESTRIAN,
     AGENT_VEHICLE,
     EGO_CENTRE_AHEAD_M,

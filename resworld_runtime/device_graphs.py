@@ -1,6 +1,6 @@
-"""The ONNX graphs behind ``export.device.DeviceArrays`` (one per operation and input count).
+"""The ONNX graphs behind ``resworld_runtime.device.DeviceArrays`` (one per operation and input count).
 
-Separate from ``export.device`` because it needs the ``onnx`` package, which only the
+Separate from ``resworld_runtime.device`` because it needs the ``onnx`` package, which only the
 ``serve-gpu`` extra (and the training side) installs.
 """
 

@@ -65,7 +65,7 @@ class ServerProcess:
         model_dir: the exported model to serve (``--model-dir``).
         settings: ``RESWORLD_*`` environment variables, e.g. ``{"RESWORLD_API_KEY": "k"}``.
         launcher: the command line before the ``serve`` arguments; the default is
-            ``python -m resworld.cli serve``. A caller that wraps the CLI passes its own
+            ``python -m resworld_cli serve``. A caller that wraps the CLI passes its own
             (the benchmark's ``python -m bench.serve_patched ... --``).
         ready_timeout_s: how long start-up may take before ``TimeoutError``.
         stop_timeout_s: how long a terminated server may take to exit before it is killed.
@@ -84,7 +84,7 @@ class ServerProcess:
     ):
         self.model_dir = Path(model_dir)
         self.settings = dict(settings or {})
-        self.launcher = list(launcher or [sys.executable, "-m", "resworld.cli", "serve"])
+        self.launcher = list(launcher or [sys.executable, "-m", "resworld_cli", "serve"])
         self.ready_timeout_s = ready_timeout_s
         self.stop_timeout_s = stop_timeout_s
         self.port = free_port() if port is None else port

@@ -11,7 +11,7 @@ watched session's heatmap).
 Both classes answer the same methods, so the engine has one code path; the tests run
 both on the CPU provider and compare the plans.
 
-The graphs (``export.device_graphs``) are built with the ``onnx`` package at first
+The graphs (``resworld_runtime.device_graphs``) are built with the ``onnx`` package at first
 use, one per operation and input count (a handful per server: the counts are batch
 sizes times history length). ``onnx`` comes with the ``serve-gpu`` extra; the CPU
 runtime image has neither, and the host path needs neither.
@@ -24,7 +24,7 @@ from typing import Sequence, Union
 import numpy as np
 import onnxruntime as ort
 
-from export.runtime import RuntimeOptions, session_options
+from resworld_runtime.loader import RuntimeOptions, session_options
 
 Array = Union[np.ndarray, ort.OrtValue]
 
@@ -84,7 +84,7 @@ class DeviceArrays:
 
     def __init__(self, options: RuntimeOptions):
         options.check()
-        import export.device_graphs  # noqa: F401  (without onnx: a clear error at start-up, not at the first plan)
+        import resworld_runtime.device_graphs  # noqa: F401  (without onnx: a clear error at start-up, not at the first plan)
 
         self.options = options
         self._sessions: dict[tuple[str, int], ort.InferenceSession] = {}
@@ -127,7 +127,7 @@ class DeviceArrays:
         return self._sessions[key]
 
     def _build(self, op: str, count: int) -> ort.InferenceSession:
-        from export.device_graphs import graph  # needs onnx (the serve-gpu extra)
+        from resworld_runtime.device_graphs import graph  # needs onnx (the serve-gpu extra)
 
         so = session_options(self.options)  # the model's threads, arena and spinning settings
         return ort.InferenceSession(graph(op, count), sess_options=so, providers=self.options.provider_list())

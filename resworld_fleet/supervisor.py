@@ -5,9 +5,9 @@ What runs (all children of this process, all on loopback, all stopped with it):
 - **store**: ``redis-server`` on a free port with no persistence (``--save ''
   --appendonly no``, its working directory a temporary one), unless ``--store-url``
   names a store that already runs;
-- **replicas**: N ``resworld serve`` processes (:class:`service.process.ServerProcess`),
+- **replicas**: N ``resworld serve`` processes (:class:`resworld_fleet.process.ServerProcess`),
   each with ``RESWORLD_STORE_URL`` and its own ``RESWORLD_REPLICA_ID``;
-- **router**: nginx hashing each session onto one replica (:mod:`service.router`).
+- **router**: nginx hashing each session onto one replica (:mod:`resworld_fleet.router`).
 
 Once every replica answers ``/readyz`` the state file (``--state-file``) is written:
 ``{"router": {"url", "pid"}, "store": {"url", "pid"}, "replicas": [{"id", "url", "pid"}]}``.
@@ -18,7 +18,7 @@ replica exits, the fleet stops with status 1. SIGINT and SIGTERM stop everything
 (router first, so no request reaches a replica that is going away) with status 0;
 the state file is removed then.
 
-Only the standard library, httpx and service.process are imported (no torch).
+Only the standard library, httpx and resworld_fleet.process are imported (no torch).
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
-from service.process import ServerProcess, free_port, stop_process
-from service.router import MissingProgram, Nginx, RouterConfig, RouterError, find_program, worker_user
+from resworld_fleet.process import ServerProcess, free_port, stop_process
+from resworld_fleet.router import MissingProgram, Nginx, RouterConfig, RouterError, find_program, worker_user
 
 STORE_SCHEMES = ("redis://", "rediss://", "unix://")
 
@@ -175,7 +175,7 @@ class Fleet:
     Entering starts the store, then the replicas (in parallel), then the router, and
     writes the state file; leaving stops the router, the replicas and the store, and
     removes the state file. Whatever fails to start is reported as :class:`FleetError`
-    (or :class:`service.router.MissingProgram`) after the parts already running stop.
+    (or :class:`resworld_fleet.router.MissingProgram`) after the parts already running stop.
 
     Args:
         config: what to run.

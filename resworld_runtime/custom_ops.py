@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import CUSTOM_DOMAIN, ManifestError
+from resworld_runtime.manifest import CUSTOM_DOMAIN, ManifestError
 
 DOMAIN = CUSTOM_DOMAIN  # "ai.onnx.contrib", fixed by onnxruntime-extensions for Python ops
 DEFORM_ATTN_OP = "ResWorldDeformAttn"

@@ -1,0 +1,3 @@
+from resworld_cli import main
+
+raise SystemExit(main())
