@@ -134,6 +134,35 @@ class Manifest:
         return can_bus_rotation_of(self.config)
 
     @property
+    def can_bus_wrap_yaw(self) -> bool:
+        """Whether the CAN-bus yaw difference is wrapped into (-180, 180] (configs older than the field: yes)."""
+        return bool(self.config.get("can_bus_wrap_yaw", True))
+
+    @property
+    def bev_range(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The BEV grid's extent in the ego frame, metres: ((x_min, x_max), (y_min, y_max)).
+
+        Configs without it are the tiny and official grids' (-30, 30) x (-15, 15).
+        """
+        bev = self.config.get("bev", {})
+        x0, x1 = bev.get("x_range", (-30.0, 30.0))
+        y0, y1 = bev.get("y_range", (-15.0, 15.0))
+        return (float(x0), float(x1)), (float(y0), float(y1))
+
+    @property
+    def waypoint_steps(self) -> int:
+        """Waypoints per trajectory: the head graph's step axis, else the config's ``head.fut_steps`` (6)."""
+        for spec in self.graphs["head"].outputs:
+            if spec.name == "final_trajectory" and isinstance(spec.shape[-2], int):
+                return int(spec.shape[-2])
+        return int(self.config.get("head", {}).get("fut_steps", 6))
+
+    @property
+    def waypoint_times_s(self) -> list[float]:
+        """Seconds ahead of each waypoint: ``step_s``, ``2 step_s``, ..."""
+        return [round(self.step_s * (i + 1), 6) for i in range(self.waypoint_steps)]
+
+    @property
     def model_hash(self) -> str:
         """One short id for the whole export: hash over the graph hashes."""
         joined = "".join(self.graphs[name].sha256 for name in GRAPH_NAMES)

@@ -1,20 +1,53 @@
-"""``resworld serve``: serve an exported model over HTTP and websocket (uvicorn)."""
+"""``resworld serve``: serve an exported model over HTTP and websocket (uvicorn).
+
+Every setting comes from ``RESWORLD_*`` environment variables (``service/settings.py``);
+the flags here, when given, override the four that people set by hand most often. A
+container therefore configures the service with ``ENV`` alone (the Dockerfile runs a
+bare ``resworld serve``).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
+if TYPE_CHECKING:
+    from service.settings import Settings
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model-dir", required=True, help="exported model directory (manifest.json + three ONNX graphs)")
+    parser.add_argument("--model-dir", default=None,
+                        help="exported model directory (manifest.json + three ONNX graphs); default RESWORLD_MODEL_DIR")
     parser.add_argument("--host", default=None, help="bind address (default 127.0.0.1 or RESWORLD_HOST)")
     parser.add_argument("--port", type=int, default=None, help="port (default 8000 or RESWORLD_PORT)")
     parser.add_argument("--log-level", default=None, help="debug|info|warning|error (default info or RESWORLD_LOG_LEVEL)")
-    parser.epilog = "Every other setting comes from RESWORLD_* environment variables (docs/api.md, Settings)."
+    parser.epilog = ("A flag left out is read from its RESWORLD_* environment variable (RESWORLD_MODEL_DIR, RESWORLD_PORT, ...), "
+                     "as is every other setting (docs/api.md, Settings); a flag given wins.")
+
+
+class SettingsError(ValueError):
+    """The flags and ``RESWORLD_*`` variables do not make a valid ``Settings``."""
+
+
+def settings_from_args(args: argparse.Namespace) -> "Settings":
+    """``Settings`` from the environment, with the flags that were given on top.
+
+    A flag left out keeps what ``RESWORLD_*`` (or the default) says; a flag given wins.
+    """
+    from service.settings import Settings
+
+    flags = {"model_dir": args.model_dir, "host": args.host, "port": args.port, "log_level": args.log_level}
+    overrides = {k: v for k, v in flags.items() if v is not None}
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        if any(e["type"] == "missing" and e["loc"] == ("model_dir",) for e in exc.errors()):
+            raise SettingsError("no model: pass --model-dir DIR or set RESWORLD_MODEL_DIR") from None
+        raise SettingsError(f"bad settings:\n{exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -22,13 +55,11 @@ def run(args: argparse.Namespace) -> int:
 
     from resworld_runtime.manifest import Manifest, ManifestError
     from service.app import create_app
-    from service.settings import Settings
 
-    overrides = {k: v for k, v in {"model_dir": args.model_dir, "host": args.host, "port": args.port, "log_level": args.log_level}.items() if v is not None}
     try:
-        settings = Settings(**overrides)
-    except ValidationError as exc:
-        print(f"resworld serve: bad settings:\n{exc}", file=sys.stderr)
+        settings = settings_from_args(args)
+    except SettingsError as exc:
+        print(f"resworld serve: {exc}", file=sys.stderr)
         return 2
     try:  # fail before binding the port when the model directory is unusable
         Manifest.load(settings.model_dir, verify=settings.verify_hashes)

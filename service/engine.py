@@ -17,9 +17,9 @@ modes lives in one small strategy each (:class:`WarpMode`, :class:`ProjectMode`)
 A history slot with no suitable frame (``None``) is filled by the current frame,
 as the released code does at a scene start.
 
-:class:`CachedFrame` is the one cached-entry type: what a session keeps per frame in
-memory, and (``to_bytes`` / ``from_bytes``, lossless) what an external history store
-holds.
+The value types (:class:`FrameInput`, :class:`CachedFrame`, :class:`PlanJob`,
+:class:`PlanOutput`) live in :mod:`service.types`, importable without onnxruntime;
+they are re-exported here for the callers that drive the engine directly.
 
 The glue between the stages (take a batch item, stack histories, check finiteness)
 goes through ``resworld_runtime.device``: numpy by default, and with IO binding the same
@@ -30,158 +30,23 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import json
 import logging
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
-from resworld_runtime.device import Array, DeviceArrays, HostArrays, array_nbytes, array_shape, arrays_for, to_host
+from resworld_runtime.device import Array, DeviceArrays, HostArrays, array_shape, arrays_for, to_host
 from resworld_runtime.loader import ModelRuntime
 from resworld.geometry import can_bus_matrix, can_bus_row, cameras_to_current, relative_pose
 from service.errors import InternalError, Timeout, Unavailable
+from service.types import BatchStats, CachedFrame, FrameInput, PlanJob, PlanOutput
 
 log = logging.getLogger("resworld.service.engine")
 
-
-
-@dataclass(frozen=True, eq=False)
-class FrameInput:
-    """One validated, decoded frame in the manifest's camera order."""
-
-    timestamp: float
-    command: int  # 0 right, 1 left, 2 straight
-    images: np.ndarray  # (N, H, W, 3) uint8 RGB
-    intrinsics: np.ndarray  # (N, 3, 3) float64
-    cam_to_ego: np.ndarray  # (N, 4, 4) float64
-    post_rot: np.ndarray  # (N, 3, 3) float64
-    post_tran: np.ndarray  # (N, 3) float64
-    ego_to_global: np.ndarray  # (4, 4) float64
-    can_bus_row: np.ndarray  # (18,) float64, absolute part (resworld.geometry.can_bus_row)
-
-
-@dataclass(frozen=True, eq=False)
-class CachedFrame:
-    """What a session keeps of one past frame: its stage output and what re-aligning it needs."""
-
-    timestamp: float
-    ego_to_global: np.ndarray  # (4, 4) float64
-    can_bus_row: np.ndarray  # (18,) float64
-    # warp: bev (E, Hb, Wb); project: frustum (N, C, D, Wf); float32, owned. A numpy array, or
-    # with IO binding an OrtValue on the model's device (resworld_runtime.device)
-    features: Array
-    intrinsics: np.ndarray | None = None  # project mode only: (N, 3, 3)
-    cam_to_ego: np.ndarray | None = None  # (N, 4, 4)
-    post_rot: np.ndarray | None = None  # (N, 3, 3)
-    post_tran: np.ndarray | None = None  # (N, 3)
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes held, host and device together."""
-        arrays = (self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran)
-        return int(sum(array_nbytes(a) for a in arrays if a is not None))
-
-    def arrays(self) -> tuple[np.ndarray | None, ...]:
-        """Every array as numpy (device features are copied to the host)."""
-        return tuple(None if a is None else to_host(a) for a in (
-            self.ego_to_global, self.can_bus_row, self.features, self.intrinsics, self.cam_to_ego, self.post_rot, self.post_tran,
-        ))  # fmt: skip
-
-    ARRAY_FIELDS: ClassVar[tuple[str, ...]] = (
-        "ego_to_global", "can_bus_row", "features", "intrinsics", "cam_to_ego", "post_rot", "post_tran",
-    )  # fmt: skip
-    MAGIC: ClassVar[bytes] = b"RWCF1\n"
-
-    def to_bytes(self) -> bytes:
-        """Lossless: a JSON header (timestamp, each array's dtype and shape) then the raw arrays."""
-        arrays = list(zip(self.ARRAY_FIELDS, self.arrays()))
-        header = {
-            "timestamp": self.timestamp,
-            "arrays": [None if a is None else [name, a.dtype.str, list(a.shape)] for name, a in arrays],
-        }
-        head = json.dumps(header).encode()
-        parts = [self.MAGIC, len(head).to_bytes(4, "little"), head]
-        parts += [np.ascontiguousarray(a).tobytes() for _, a in arrays if a is not None]
-        return b"".join(parts)
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> "CachedFrame":
-        """The inverse of :meth:`to_bytes` (arrays own their memory); ValueError on a foreign blob."""
-        if not data.startswith(cls.MAGIC):
-            raise ValueError("not a cached frame (bad magic)")
-        at = len(cls.MAGIC)
-        size = int.from_bytes(data[at : at + 4], "little")
-        header = json.loads(data[at + 4 : at + 4 + size])
-        at += 4 + size
-        fields: dict[str, np.ndarray | None] = {name: None for name in cls.ARRAY_FIELDS}
-        for spec in header["arrays"]:
-            if spec is None:
-                continue
-            name, dtype, shape = spec
-            dt = np.dtype(dtype)
-            count = int(np.prod(shape, dtype=np.int64))
-            end = at + count * dt.itemsize
-            if end > len(data) or name not in fields:
-                raise ValueError(f"cached frame blob is truncated or has an unknown array {name!r}")
-            fields[name] = np.frombuffer(data, dt, count, at).reshape(shape).copy()
-            at = end
-        if at != len(data):
-            raise ValueError("cached frame blob has trailing bytes")
-        return cls(timestamp=float(header["timestamp"]), **fields)  # type: ignore[arg-type]
-
-
-@dataclass(eq=False)
-class PlanJob:
-    """One new frame and its T - 1 history slots (``None`` = the current frame stands in)."""
-
-    frame: FrameInput
-    history: Sequence[CachedFrame | None]
-    enqueued: float = 0.0  # time.perf_counter() at submit
-    want_heatmap: bool = False  # someone watches the session: also return PlanOutput.heatmap
-
-
-@dataclass(eq=False)
-class PlanOutput:
-    prior_trajectory: np.ndarray  # (modes, steps, 2) per-step offsets, planning frame, m
-    final_trajectory: np.ndarray  # (modes, steps, 2)
-    cached: CachedFrame  # the new frame, ready to append to its session
-    queue_ms: float
-    image_ms: float
-    bev_ms: float
-    head_ms: float
-    batch_size: int
-    # (Hb, Wb) float32 per-cell L2 norm over channels of the head's slot-0 BEV (warp: the new
-    # frame's bev; project: bev[b, 0]); only for a job with want_heatmap
-    heatmap: np.ndarray | None = None
-    # device features only: whether cached.features is finite, measured on the device (not
-    # copied back to check); a numpy cached.features is checked by non_finite() itself
-    features_finite: bool | None = None
-
-    def non_finite(self) -> str | None:
-        """The first output that holds a NaN or infinity (``None`` when all are finite).
-
-        Checked before a frame is committed: a non-finite cached feature would poison
-        every later plan of its session.
-        """
-        for name, array in (("final_trajectory", self.final_trajectory), ("prior_trajectory", self.prior_trajectory)):
-            if not np.isfinite(array).all():
-                return name
-        features = self.cached.features
-        if not (np.isfinite(features).all() if isinstance(features, np.ndarray) else self.features_finite):
-            return "cached features (the frame's bev or frustum)"
-        return None
-
-
-@dataclass(frozen=True)
-class BatchStats:
-    size: int
-    image_s: float
-    bev_s: float
-    head_s: float
 
 
 @dataclass
@@ -305,7 +170,7 @@ class Engine:
         self.temporal_mode = self.manifest.temporal_mode
         assert self.temporal_mode in TEMPORAL_MODES, f"unknown temporal mode {self.temporal_mode!r}"
         self.mode = TEMPORAL_MODES[self.temporal_mode]
-        self.num_frames = int(self.manifest.num_frames)
+        self.num_frames = self.manifest.num_frames
         self.max_batch_size = max_batch_size
         self.max_queue_delay_s = max_queue_delay_s
         self.retry_after_s = retry_after_s
@@ -316,7 +181,7 @@ class Engine:
         self._head_warps = "frame_to_current" in runtime.input_names("head")
         # numpy glue, or with IO binding the same glue on the device (cached features stay there)
         self.arrays = arrays_for(runtime.options)
-        self._wrap_yaw = bool(self.manifest.config.get("can_bus_wrap_yaw", True))
+        self._wrap_yaw = self.manifest.can_bus_wrap_yaw
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
         self._thread: threading.Thread | None = None
 
@@ -378,17 +243,29 @@ class Engine:
                 batch.append(item)
             live = [p for p in batch if p.future.set_running_or_notify_cancel()]
             if live:
-                try:
-                    outputs = self.run_batch([p.job for p in live])
-                except Exception:  # onnxruntime errors are untyped; every waiter gets a 500
-                    log.exception("batch of %d failed", len(live))
-                    for p in live:
-                        p.future.set_exception(InternalError("inference failed; see the server log"))
-                else:
-                    for p, out in zip(live, outputs):
-                        p.future.set_result(out)
+                self._serve(live)
             if stop:
                 return
+
+    def _serve(self, live: list[_Pending]) -> None:
+        """Run one batch and answer its waiters.
+
+        onnxruntime's errors are untyped and say nothing of which frame caused them, so a
+        failed batch of several jobs runs again job by job: only the job that fails on its
+        own gets the 500, the others get their plans (each then exactly a lone run's).
+        """
+        try:
+            outputs = self.run_batch([p.job for p in live])
+        except Exception:
+            log.exception("batch of %d failed%s", len(live), "; running its jobs one by one" if len(live) > 1 else "")
+            if len(live) == 1:
+                live[0].future.set_exception(InternalError("inference failed; see the server log"))
+                return
+            for p in live:
+                self._serve([p])
+            return
+        for p, out in zip(live, outputs):
+            p.future.set_result(out)
 
     # ------------------------------------------------------------------ the stages
 
@@ -494,3 +371,7 @@ class Engine:
         frame = self.dummy_frame()
         for size in sorted(set(batch_sizes)):
             self.run_batch([PlanJob(frame, [None] * (self.num_frames - 1)) for _ in range(size)])
+
+
+# the value types are re-exported for the callers that drive the engine directly (benchmarks, tests)
+__all__ = ["BatchStats", "CachedFrame", "Engine", "FrameInput", "PlanJob", "PlanOutput", "ProjectMode", "TEMPORAL_MODES", "WarpMode"]

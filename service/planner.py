@@ -1,22 +1,28 @@
 """The serving logic behind ``/v1/plan`` and the websocket stream, framework-free.
 
-:class:`PlanService` owns the long-lived objects of one app (manifest, engine,
-session store, metrics, decode pool) and turns a list of validated frames into
-:class:`service.schemas.FrameResult` s:
+:class:`PlanService` holds the long-lived objects of one app (manifest, session
+table, history-store replication, metrics, decode pool, watchers) and, once an
+engine is attached, turns a list of validated frames into
+:class:`service.schemas.FrameResult` s. :meth:`PlanService.plan` reads in four steps:
 
-1. validate and decode *every* frame (decode pool, off the event loop);
-2. lock the sessions involved (sorted order, per-session asyncio locks);
-3. refuse out-of-order or duplicate timestamps (409) before any work;
-   A frame that re-sends a committed one (same session, timestamp and content) is
-   answered from the session's replay window and runs nothing;
-4. per session, frame after frame in timestamp order: reset decision, history
-   selection, one engine job, a finiteness check of every output; sessions run
-   concurrently, so frames of different sessions share onnxruntime batches;
-5. only when every frame succeeded, swap in the new session histories (within the
-   byte budget).
+1. **ordering**: decode *every* frame (decode pool, off the event loop), then per
+   session the frames in timestamp order; two frames of one session at one time are
+   refused (409) before any work;
+2. **replays**: lock the sessions (sorted order), bring each hot copy up to the
+   history store's, and per frame either find it in the session's replay window (a
+   re-send of a committed frame: answered as it was, runs nothing) or check that it is
+   newer than everything before it (409 out of order / duplicate);
+3. **run**: per session, frame after frame: reset decision, history selection, one
+   engine job, a finiteness check of every output; sessions run concurrently, so
+   frames of different sessions share onnxruntime batches;
+4. **commit**: only when every frame succeeded, the results are built (once each),
+   remembered in the replay windows, written through to the history store and
+   swapped into the session table (within the byte budget); then watchers get them.
 
-Any error before step 5 leaves every session exactly as it was. The whole request
-runs against one deadline (``request_timeout_s`` from its arrival).
+Any error before step 4 leaves every session exactly as it was. The whole request
+runs against one deadline (``request_timeout_s`` from its arrival); each wait that
+passes it answers 504 with its own code (``decode_timeout``, ``session_busy``,
+``timeout``).
 """
 
 from __future__ import annotations
@@ -25,16 +31,16 @@ import asyncio
 import concurrent.futures
 import logging
 import time
-from typing import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
 from resworld_runtime.manifest import Manifest
-from resworld_runtime.loader import RuntimeOptions, load_model
-from service.engine import BatchStats, Engine, FrameInput, PlanJob, PlanOutput
 from service.errors import Conflict, InvalidInput, NotFound, PayloadTooLarge, ServiceError, Timeout, Unavailable
 from service.limits import InflightGate
 from service.metrics import Metrics
+from service.replication import Replication, Source, StoreLabel
 from service.schemas import (
     COMMANDS,
     FrameBase,
@@ -46,29 +52,64 @@ from service.schemas import (
     ModelRef,
     ReadyStatus,
     SessionInfo,
+    SessionList,
+    SessionSummary,
     Timing,
 )
 from service.sessions import Admission, History, HistoryPolicy, Replay, SessionState, SessionStore, check_order
-from service.store import StoreConflict, StoreError, StoreHealth, open_store
 from service.settings import Settings
+from service.store import open_store
+from service.types import BatchStats, CachedFrame, PlanJob, PlanOutput
 from service.validation import InputSpec, Prepared, join, prepare_frame
-from service.watch import WatchFrame, WatchHub
+from service.watch import WatchHub
+
+if TYPE_CHECKING:
+    from service.engine import Engine
 
 log = logging.getLogger("resworld.service")
 
+# (session id, frame, field prefix of the frame in the request: "frames[3]", or "" on a stream)
+FrameItem = tuple[str, FrameBase, str]
+
+
+@dataclass(frozen=True, eq=False)
+class Planned:
+    """One frame that ran, before its result is built (step 3 -> step 4)."""
+
+    index: int  # position in the request
+    session_id: str
+    prepared: Prepared
+    admission: Admission
+    output: PlanOutput
+    total_ms: float  # request arrival -> this frame's output
+    entries: tuple[CachedFrame, ...]  # the session's cached frames once this frame is in
+
 
 class PlanService:
-    """Everything one app keeps alive; built in ``lifespan``, kept on ``app.state.service``."""
+    """Everything one app keeps alive; built in ``lifespan``, kept on ``app.state.service``.
 
-    def __init__(self, settings: Settings, manifest: Manifest, clock: Callable[[], float] = time.monotonic):
+    Args:
+        settings: the service settings.
+        manifest: the served model's manifest.
+        engine: a started engine; ``None`` until :meth:`attach` is called (``lifespan``
+            loads the model in the background and attaches it when it is warm).
+        clock: monotonic seconds for session idle times (tests step it).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        manifest: Manifest,
+        engine: Engine | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.settings = settings
         self.manifest = manifest
         self.metrics = Metrics(settings.max_batch_size)
-        tolerance = settings.history_tolerance_s or manifest.history_tolerance_s
         self.policy = HistoryPolicy(
-            num_frames=int(manifest.num_frames),
-            spacing_s=float(manifest.history_spacing_s),
-            tolerance_s=float(tolerance),
+            num_frames=manifest.num_frames,
+            spacing_s=manifest.history_spacing_s,
+            tolerance_s=settings.history_tolerance_s or manifest.history_tolerance_s,
             gap_s=settings.history_gap_s,
             jump_m=settings.pose_jump_m,
             max_speed_mps=settings.max_speed_mps,
@@ -77,10 +118,11 @@ class PlanService:
         )
         self.spec = InputSpec(
             cameras=tuple(manifest.cameras),
-            image_hw=(int(manifest.image_height), int(manifest.image_width)),
+            image_hw=(manifest.image_height, manifest.image_width),
             max_pixels=settings.max_pixels,
             can_bus_rotation=manifest.can_bus_rotation,
         )
+        history_store = open_store(settings.store_url, manifest.model_hash, settings.session_ttl_s, settings.store_timeout_s)
         self.store = SessionStore(
             settings.max_sessions,
             settings.session_ttl_s,
@@ -88,11 +130,11 @@ class PlanService:
             retry_after_s=settings.retry_after_s,
             clock=clock,
             on_evict=lambda reason: self.metrics.evictions.labels(reason).inc(),
-            on_drop=lambda sid: self.history_store.released(sid),
+            on_drop=history_store.released,
         )
-        self.history_store = open_store(settings.store_url, manifest.model_hash, settings.session_ttl_s, settings.store_timeout_s)
-        self.store_health = StoreHealth(max_backoff_s=settings.store_retry_max_s)
-        self.metrics.store_up.set(1)
+        self.replication = Replication(
+            history_store, self.store, self.metrics, retry_max_s=settings.store_retry_max_s, retry_after_s=settings.retry_after_s
+        )
         self.gate = InflightGate(
             settings.max_inflight_requests,
             settings.max_inflight_bytes,
@@ -110,198 +152,64 @@ class PlanService:
             queue_depth=lambda: self.engine.queue_depth if self.engine else 0,
         )
         self.metrics.cached_bytes_budget.set(settings.max_cached_bytes)
-        bev = manifest.config.get("bev", {})
         self.watch = WatchHub(
             settings.max_watchers,
             settings.watch_queue_frames,
             cameras=tuple(manifest.cameras),
-            bev_range=(tuple(bev.get("x_range", (-30.0, 30.0))), tuple(bev.get("y_range", (-15.0, 15.0)))),
+            bev_range=manifest.bev_range,
             retry_after_s=settings.retry_after_s,
             on_drop=self.metrics.watch_dropped.inc,
         )
         self.metrics.watchers.set_function(lambda: self.watch.count)
+        if engine is not None:
+            self.attach(engine)
 
     # ------------------------------------------------------------------ lifecycle
 
-    def load(self) -> None:
-        """Build the onnxruntime sessions and warm them up (blocking; run it in a thread)."""
-        s = self.settings
-        try:
-            runtime = load_model(
-                s.model_dir,
-                RuntimeOptions(
-                    intra_op_threads=s.intra_op_threads,
-                    inter_op_threads=s.inter_op_threads,
-                    graph_optimization=s.graph_optimization,
-                    allow_spinning=s.allow_spinning,
-                    verify_hashes=s.verify_hashes,
-                    providers=tuple(s.providers),
-                    provider_options=s.provider_options,
-                    io_binding=s.io_binding,
-                    enable_cpu_mem_arena=self.cpu_mem_arena(),
-                    arena_extend_strategy=s.arena_extend_strategy,
-                ),
-            )
-            engine = Engine(
-                runtime,
-                max_batch_size=s.max_batch_size,
-                max_queue_delay_s=s.max_queue_delay_ms / 1e3,
-                max_queue_size=s.max_queue_size,
-                retry_after_s=s.retry_after_s,
-                on_batch=self._on_batch,
-            )
-            self.status = "warming_up"
-            if s.warmup:
-                engine.warm_up((1, s.max_batch_size))
-            engine.start()
-        except Exception as exc:
-            log.exception("model load failed")
-            self.status, self.detail = "failed", f"{type(exc).__name__}: {exc}"
-            return
+    def warming_up(self) -> None:
+        """The model is loaded and warming up (``/readyz`` says so)."""
+        self.status = "warming_up"
+
+    def attach(self, engine: Engine) -> None:
+        """Serve with ``engine`` (started and warm) from now on; ``/readyz`` turns ready."""
         self.engine = engine
-        self.status = "ready"
+        self.status, self.detail = "ready", None
         self.metrics.ready.set(1)
-        log.info("model %s %s (%s, %s) ready", self.manifest.model_name, self.manifest.model_version, self.manifest.model_hash, self.manifest.temporal_mode)
+        m = self.manifest
+        log.info("model %s %s (%s, %s) ready", m.model_name, m.model_version, m.model_hash, m.temporal_mode)
 
-    # the official input size: from here up, onnxruntime's CPU arena keeps gigabytes of warm-up peak
-    ARENA_OFF_FROM_PIXELS = 256 * 704
+    def failed(self, exc: BaseException) -> None:
+        """The model could not be loaded; ``/readyz`` answers 503 with the reason."""
+        self.status, self.detail = "failed", f"{type(exc).__name__}: {exc}"
 
-    def cpu_mem_arena(self) -> bool:
-        """The ``enable_cpu_mem_arena`` setting, or the model's default when it is unset."""
-        if self.settings.enable_cpu_mem_arena is not None:
-            return self.settings.enable_cpu_mem_arena
-        return int(self.manifest.image_height) * int(self.manifest.image_width) < self.ARENA_OFF_FROM_PIXELS
+    def on_batch(self, stats: BatchStats) -> None:
+        """The engine's per-batch callback (its worker thread): batch size and stage times."""
+        self.metrics.observe_batch(stats.size, stats.image_s, stats.bev_s, stats.head_s)
 
     def close(self) -> None:
+        """Stop the engine and the decode pool (blocking)."""
         if self.engine is not None:
             self.engine.stop()
         self.decode_pool.shutdown(wait=False, cancel_futures=True)
 
     async def aclose(self) -> None:
-        await self.history_store.close()
+        await self.replication.close()
 
     def _on_inflight(self, requests: int, nbytes: int) -> None:
         self.metrics.inflight_requests.set(requests)
         self.metrics.inflight_bytes.set(nbytes)
 
-    def _on_batch(self, stats: BatchStats) -> None:
-        self.metrics.observe_batch(stats.size, stats.image_s, stats.bev_s, stats.head_s)
-
     def readiness(self) -> ReadyStatus:
         detail = self.detail
-        if self.status == "ready" and not self.store_health.up:
+        degraded = self.replication.degraded()
+        if self.status == "ready" and degraded is not None:
             # still ready: every replica keeps serving from its hot copies while the store is away
-            detail = f"degraded: history store unreachable ({self.store_health.detail}); serving from memory"
+            detail = f"degraded: {degraded}; serving from memory"
         return ReadyStatus(ready=self.status == "ready", status=self.status, detail=detail)
 
-    # ------------------------------------------------------------------ the history store
-
-    def _store_failed(self, op: str, exc: Exception) -> None:
-        if self.store_health.up:
-            log.warning("history store %s failed, serving from memory: %s", op, exc)
-        self.store_health.failed(exc)
-        self.metrics.store_errors.labels(op).inc()
-        self.metrics.store_up.set(0)
-
-    def _store_ok(self) -> None:
-        if not self.store_health.up:
-            log.info("history store reachable again")
-        self.store_health.succeeded()
-        self.metrics.store_up.set(1)
-
-    async def _timed(self, op: str, coro):
-        start = time.perf_counter()
-        try:
-            return await coro
-        finally:
-            self.metrics.store_seconds.labels(op).observe(time.perf_counter() - start)
-
-    async def sync(self, s: SessionState) -> str:
-        """Bring a locked session's hot copy up to the store's; returns where its history is from.
-
-        ``memory``: this replica's copy is current; ``store``: loaded now (this replica lacked
-        the session, or another replica committed since); ``none``: no history anywhere.
-        With the store unreachable, the hot copy is used as it is.
-        """
-        hs = self.history_store
-        if hs.shared and self.store_health.may_try():
-            try:
-                version = await self._timed("read", hs.version(s.session_id))
-                newer = version is not None and version != s.version and not (s.dirty and version < s.version)
-                if newer:
-                    stored = await self._timed("read", hs.load(s.session_id))
-                    if stored is not None:
-                        self.store.replace(s, stored.history, stored.version)
-                        s.dirty = False
-                        self._store_ok()
-                        return "store"
-                elif version is None and s.version > 0 and not s.dirty:
-                    # deleted through another replica, or expired in the store: this copy is stale
-                    self.store.replace(s, History(), 0)
-                self._store_ok()
-            except StoreError as exc:
-                self._store_failed("read", exc)
-        return "memory" if s.history.frames_seen else "none"
-
-    async def _write(self, s: SessionState, new: History) -> tuple[int, str]:
-        """Write a session's new history through to the store; (its new version, the reply's ``store``)."""
-        hs = self.history_store
-        if not self.store_health.may_try():
-            s.dirty = True
-            return s.version + 1, "degraded"
-        try:
-            # a dirty session's copy is not in the store: put all of it back, unconditionally
-            expected, old = (None, History()) if s.dirty else (s.version, s.history)
-            version = await self._timed("write", hs.commit(s.session_id, expected, old, new))
-        except StoreConflict as exc:
-            self.metrics.store_conflicts.inc()
-            raise Conflict(
-                f"another replica committed a frame of session {s.session_id!r} first (version {exc.current}); "
-                "re-send the frame: the same frame is then answered as a replay",
-                "session_id",
-                code="session_conflict",
-            ) from None
-        except StoreError as exc:
-            self._store_failed("write", exc)
-            s.dirty = True
-            return s.version + 1, "degraded"
-        self._store_ok()
-        s.dirty = False
-        return version, "written" if hs.shared else "local"
-
-    def store_status(self, s: SessionState) -> str:
-        if not self.history_store.shared:
-            return "local"
-        return "degraded" if s.dirty else "written"
-
     async def resync(self) -> int:
-        """Write back the sessions committed while the store was down (the sweeper calls this); returns how many."""
-        if not self.history_store.shared or not self.store_health.may_try():
-            return 0
-        dirty = [s for s in self.store.sessions() if s.dirty]
-        if not dirty and self.store_health.up:
-            return 0
-        try:
-            await self._timed("read", self.history_store.ping())
-        except StoreError as exc:
-            self._store_failed("ping", exc)
-            return 0
-        self._store_ok()
-        written = 0
-        for s in dirty:
-            if s.lock.locked():
-                continue  # a request holds it: that request's commit writes it back
-            async with s.lock:
-                if not s.dirty or self.store.get(s.session_id) is not s:
-                    continue
-                try:
-                    s.version = await self._timed("write", self.history_store.commit(s.session_id, None, History(), s.history))
-                except (StoreError, StoreConflict) as exc:
-                    self._store_failed("write", exc)
-                    break
-                s.dirty = False
-                written += 1
-        return written
+        """Write back the sessions committed while the store was down (the sweeper calls this)."""
+        return await self.replication.resync()
 
     # ------------------------------------------------------------------ info
 
@@ -311,20 +219,20 @@ class PlanService:
             name=m.model_name,
             version=m.model_version,
             hash=m.model_hash,
-            trained=bool(m.trained),
+            trained=m.trained,
             weights_source=m.weights_source,
             state_dict_sha256=m.state_dict_sha256,
             weights_file_sha256=m.weights_file_sha256,
             temporal_mode=m.temporal_mode,
-            num_frames=int(m.num_frames),
-            history_spacing_s=float(m.history_spacing_s),
+            num_frames=m.num_frames,
+            history_spacing_s=m.history_spacing_s,
             history_tolerance_s=self.policy.tolerance_s,
-            step_s=float(m.step_s),
-            waypoint_times_s=[round(m.step_s * (i + 1), 6) for i in range(self._steps())],
+            step_s=m.step_s,
+            waypoint_times_s=m.waypoint_times_s,
             cameras=list(m.cameras),
-            image_height=int(m.image_height),
-            image_width=int(m.image_width),
-            opset=int(m.opset),
+            image_height=m.image_height,
+            image_width=m.image_width,
+            opset=m.opset,
             deform_op=m.deform_op,
             precision=dict(m.precision),
             conventions=dict(m.conventions),
@@ -332,23 +240,24 @@ class PlanService:
             versions=dict(m.versions),
         )
 
-    def _steps(self) -> int:
-        for spec in self.manifest.graphs["head"].outputs:
-            if spec.name == "final_trajectory" and isinstance(spec.shape[-2], int):
-                return int(spec.shape[-2])
-        return int(self.manifest.config.get("head", {}).get("fut_steps", 6))
+    def list_sessions(self) -> SessionList:
+        """The live sessions of this replica (its hot copies)."""
+        out = []
+        for sid in self.store.ids():
+            state = self.store.get(sid)  # an expired idle session is evicted on the way
+            if state is not None:
+                h = state.history
+                out.append(
+                    SessionSummary(
+                        session_id=sid, last_timestamp=h.last_timestamp, history_length=len(h.entries), watchers=self.watch.watchers(sid)
+                    )
+                )
+        return SessionList(sessions=out)
 
     async def session_info(self, session_id: str, digest: bool = False) -> SessionInfo | None:
         """A session as this replica holds it, else as the shared store holds it (any replica answers)."""
         s = self.store.get(session_id)
-        stored = None
-        if self.history_store.shared and self.store_health.may_try():
-            try:  # read only: the hot copy is brought up to date by the session's next frame
-                version = await self._timed("read", self.history_store.version(session_id))
-                if version is not None and (s is None or (version > s.version and not s.dirty)):
-                    stored = await self._timed("read", self.history_store.load(session_id))
-            except StoreError as exc:
-                self._store_failed("read", exc)
+        stored = await self.replication.newer(session_id, s)
         if stored is not None:
             h, version, idle, expires, source = stored.history, stored.version, None, None, "store"
         elif s is not None:
@@ -375,26 +284,12 @@ class PlanService:
         freed, found = 0, False
         if self.store.get(session_id) is not None:
             freed, found = await self.store.delete(session_id, self.settings.request_timeout_s), True
-        if self.history_store.shared:
-            try:
-                found = await self._timed("write", self.history_store.delete(session_id)) or found
-            except StoreError as exc:
-                self._store_failed("write", exc)
-                raise Unavailable(
-                    f"the history store is unreachable, so session {session_id!r} cannot be deleted everywhere; retry later",
-                    code="store_unavailable",
-                    retry_after_s=self.settings.retry_after_s,
-                ) from None
+        found = await self.replication.delete(session_id) or found
         if not found:
             raise NotFound(f"no session {session_id!r}", "session_id", code="session_not_found")
         return freed
 
     # ------------------------------------------------------------------ planning
-
-    def _prepare_all(self, frames: Sequence[tuple[str, FrameBase, str]]) -> list[Prepared]:
-        # runs off the decode pool (asyncio.to_thread) and fans the cameras out to it: a pool
-        # worker that waited on its own pool could deadlock once every worker did
-        return [prepare_frame(frame, self.spec, field, self.decode_pool.map) for _, frame, field in frames]
 
     def deadline_for(self, arrival: float) -> float:
         """The one deadline of a request that arrived at ``arrival`` (``time.perf_counter``)."""
@@ -402,7 +297,7 @@ class PlanService:
 
     @staticmethod
     def remaining(deadline: float) -> float:
-        """Seconds left before ``deadline``; 504 when there are none."""
+        """Seconds left before ``deadline``; 504 ``timeout`` when there are none."""
         left = deadline - time.perf_counter()
         if left <= 0:
             raise Timeout("the request deadline (request_timeout_s) passed before it could finish")
@@ -410,7 +305,7 @@ class PlanService:
 
     async def plan(
         self,
-        frames: Sequence[tuple[str, FrameBase, str]],
+        frames: Sequence[FrameItem],
         all_modes: bool,
         arrival: float | None = None,
         deadline: float | None = None,
@@ -431,14 +326,37 @@ class PlanService:
                 "frames",
                 code="too_many_frames",
             )
-        prepared = await asyncio.wait_for(asyncio.to_thread(self._prepare_all, frames), self.remaining(deadline))
+        prepared = await self._decode(frames, deadline)
+        order = self._ordering(frames, prepared)
+        async with self.store.acquire(order, self.remaining(deadline)) as sessions:
+            sources = {sid: await self.replication.sync(sessions[sid]) for sid in order}
+            replays = self._replays(frames, prepared, order, sessions)
+            planned, updates = await self._run(engine, frames, prepared, order, sessions, replays, arrival, deadline)
+            results = await self._commit(planned, updates, sessions, sources)
+        return self._replies(frames, results, replays, sources, sessions, all_modes)
 
-        # per session, frames in timestamp order (stable: request order breaks no ties, duplicates are refused)
+    async def _decode(self, frames: Sequence[FrameItem], deadline: float) -> list[Prepared]:
+        """Validate and decode every frame; 504 ``decode_timeout`` when that outlives the deadline."""
+        try:
+            return await asyncio.wait_for(asyncio.to_thread(self._prepare_all, frames), self.remaining(deadline))
+        except TimeoutError:
+            raise Timeout(
+                "decoding the request's images outlived the request deadline (request_timeout_s)", code="decode_timeout"
+            ) from None
+
+    def _prepare_all(self, frames: Sequence[FrameItem]) -> list[Prepared]:
+        # runs off the decode pool (asyncio.to_thread) and fans the cameras out to it: a pool
+        # worker that waited on its own pool could deadlock once every worker did
+        return [prepare_frame(frame, self.spec, field, self.decode_pool.map) for _, frame, field in frames]
+
+    @staticmethod
+    def _ordering(frames: Sequence[FrameItem], prepared: Sequence[Prepared]) -> dict[str, list[int]]:
+        """Per session, its frames' indices in timestamp order; 409 for two of one session at one time."""
         order: dict[str, list[int]] = {}
         for i, (sid, _, _) in enumerate(frames):
             order.setdefault(sid, []).append(i)
         for sid, idx in order.items():
-            idx.sort(key=lambda i: prepared[i].frame.timestamp)
+            idx.sort(key=lambda i: prepared[i].frame.timestamp)  # stable: duplicates are refused below
             for a, b in zip(idx, idx[1:]):
                 if prepared[a].frame.timestamp == prepared[b].frame.timestamp:
                     raise Conflict(
@@ -446,91 +364,140 @@ class PlanService:
                         join(frames[b][2], "timestamp"),
                         code="duplicate_timestamp",
                     )
+        return order
 
+    @staticmethod
+    def _replays(
+        frames: Sequence[FrameItem], prepared: Sequence[Prepared], order: dict[str, list[int]], sessions: dict[str, SessionState]
+    ) -> dict[int, Replay]:
+        """The frames that re-send committed ones; every other frame must be newer than the one before (409)."""
+        replays: dict[int, Replay] = {}
+        for sid, idx in order.items():  # every check before any work
+            history = sessions[sid].history
+            last = history.last_timestamp
+            for i in idx:
+                timestamp = prepared[i].frame.timestamp
+                replay = history.replay_of(timestamp, prepared[i].digest)
+                if replay is not None:
+                    replays[i] = replay
+                    continue
+                check_order(timestamp, last, frames[i][1].reset, join(frames[i][2], "timestamp"))
+                last = timestamp
+        return replays
+
+    async def _run(
+        self,
+        engine: Engine,
+        frames: Sequence[FrameItem],
+        prepared: Sequence[Prepared],
+        order: dict[str, list[int]],
+        sessions: dict[str, SessionState],
+        replays: dict[int, Replay],
+        arrival: float,
+        deadline: float,
+    ) -> tuple[dict[str, list[Planned]], dict[str, History]]:
+        """Run every new frame; per session its planned frames and its next history (no replays yet)."""
+        planned: dict[str, list[Planned]] = {}
+        updates: dict[str, History] = {}
+
+        async def run_session(sid: str, idx: list[int]) -> None:
+            history = sessions[sid].history
+            done: list[Planned] = []
+            for i in idx:
+                if i in replays:
+                    continue
+                p, reset, field = prepared[i], frames[i][1].reset, frames[i][2]
+                admission = history.admit(p.frame, reset, self.policy)
+                job = PlanJob(p.frame, admission.history, want_heatmap=self.watch.watching(sid))
+                out = await engine.submit(job, self.remaining(deadline))
+                problem = out.non_finite()
+                if problem is not None:
+                    raise InvalidInput(
+                        f"the model's {problem} is not finite for this frame (check its calibration, pose and "
+                        "ego_status); nothing was committed",
+                        field or None,
+                        code="non_finite_output",
+                    )
+                history = history.with_frame(admission, out.cached, self.policy)
+                done.append(Planned(i, sid, p, admission, out, (time.perf_counter() - arrival) * 1e3, history.entries))
+            if done:  # a session of replays only commits nothing
+                planned[sid], updates[sid] = done, history
+
+        try:
+            async with asyncio.TaskGroup() as group:
+                for sid, idx in order.items():
+                    group.create_task(run_session(sid, idx))
+        except BaseExceptionGroup as eg:
+            raise _first_service_error(eg) from None
+        return planned, updates
+
+    async def _commit(
+        self,
+        planned: dict[str, list[Planned]],
+        updates: dict[str, History],
+        sessions: dict[str, SessionState],
+        sources: dict[str, Source],
+    ) -> dict[int, FrameResult]:
+        """Build each new frame's result, remember it for re-sends, write through, swap the histories in."""
+        expected = self.replication.expected_label()
         results: dict[int, FrameResult] = {}
-        replayed: set[int] = set()
-        async with self.store.acquire(order, self.remaining(deadline)) as sessions:
-            sources = {sid: await self.sync(sessions[sid]) for sid in order}
-            for sid, idx in order.items():  # every ordering check (and replay lookup) before any work
-                history = sessions[sid].history
-                last = history.last_timestamp
-                for i in idx:
-                    replay = history.replay_of(prepared[i].frame.timestamp, prepared[i].digest)
-                    if replay is not None:
-                        results[i] = replay.result
-                        replayed.add(i)
-                        continue
-                    check_order(prepared[i].frame.timestamp, last, frames[i][1].reset, join(frames[i][2], "timestamp"))
-                    last = prepared[i].frame.timestamp
+        for sid, done in planned.items():
+            for p in done:
+                results[p.index] = self._result(p, sources[sid], expected)
+            # a reset drops the replay window: only the frames from the last reset on are remembered
+            first = max((k for k, p in enumerate(done) if p.admission.reset), default=0)
+            history = updates[sid]
+            for p in done[first:]:
+                history = history.with_replay(Replay(p.prepared.frame.timestamp, p.prepared.digest, results[p.index]), self.policy)
+            updates[sid] = history
+        self.store.check_room(sessions, updates)  # 503 memory_budget before anything is written
+        versions: dict[str, int] = {}
+        for sid, history in updates.items():  # write-through, before the reply
+            versions[sid], label = await self.replication.write(sessions[sid], history)
+            if label != expected:  # the write found the store down: say so (the replay window keeps the first answer)
+                for p in planned[sid]:
+                    results[p.index] = _relabel(results[p.index], sources[sid], label)
+        self.store.commit(sessions, updates, versions)
+        # never waits: a slow watcher drops its oldest frames
+        self.watch.publish(
+            [
+                (sid, self.watch.capture(results[p.index], p.prepared.frame, p.admission.history, p.entries, p.output.heatmap))
+                for sid, done in planned.items()
+                if self.watch.watching(sid)
+                for p in done
+            ]
+        )
+        return results
 
-            updates: dict[str, History] = {}
-            watched: list[tuple[str, WatchFrame]] = []  # committed frames of watched sessions
-
-            async def run_session(sid: str, idx: list[int]) -> None:
-                history = sessions[sid].history
-                for i in idx:
-                    if i in replayed:
-                        continue
-                    p = prepared[i]
-                    admission = history.admit(p.frame, frames[i][1].reset, self.policy)
-                    job = PlanJob(p.frame, admission.history, want_heatmap=self.watch.watching(sid))
-                    out = await engine.submit(job, self.remaining(deadline))
-                    problem = out.non_finite()
-                    if problem is not None:
-                        raise InvalidInput(
-                            f"the model's {problem} is not finite for this frame (check its calibration, pose and "
-                            "ego_status); nothing was committed",
-                            frames[i][2] or None,
-                            code="non_finite_output",
-                        )
-                    history = history.with_frame(admission, out.cached, self.policy)
-                    result = self._result(sid, p, admission, out, (time.perf_counter() - arrival) * 1e3, len(history.entries))
-                    history = history.with_replay(Replay(p.frame.timestamp, p.digest, result), self.policy)
-                    results[i] = result
-                    if self.watch.watching(sid):
-                        watched.append((sid, self.watch.capture(result, p.frame, admission.history, history.entries, out.heatmap)))
-                if history is not sessions[sid].history:  # a request of replays only commits nothing
-                    updates[sid] = history
-
-            try:
-                async with asyncio.TaskGroup() as group:
-                    for sid, idx in order.items():
-                        group.create_task(run_session(sid, idx))
-            except BaseExceptionGroup as eg:
-                raise _first_service_error(eg) from None
-            self.store.check_room(sessions, updates)  # 503 memory_budget before anything is written
-            versions, stored = {}, {}
-            for sid, history in updates.items():  # write-through, before the reply
-                versions[sid], stored[sid] = await self._write(sessions[sid], history)
-            self.store.commit(sessions, updates, versions)
-            for sid in order:
-                stored.setdefault(sid, self.store_status(sessions[sid]))
-            # never waits: a slow watcher drops its oldest frames
-            self.watch.publish([(sid, w.with_history(source=sources[sid], store=stored[sid])) for sid, w in watched])
-
+    def _replies(
+        self,
+        frames: Sequence[FrameItem],
+        results: dict[int, FrameResult],
+        replays: dict[int, Replay],
+        sources: dict[str, Source],
+        sessions: dict[str, SessionState],
+        all_modes: bool,
+    ) -> list[FrameResult]:
+        """The results in request order (replays as first sent, marked), counted in the metrics."""
         replies = []
         for i, (sid, _, _) in enumerate(frames):
-            result = results[i]
-            result = result.model_copy(
-                update={"history": result.history.model_copy(update={"source": sources[sid], "store": stored[sid]})}
-            )
-            if i in replayed:
-                result = result.model_copy(update={"replay": True})
+            if i in replays:
                 self.metrics.replays.inc()
+                result = _relabel(replays[i].result, sources[sid], self.replication.label(sessions[sid]), replay=True)
             else:
+                result = results[i]
                 self.metrics.queue.observe(result.timing.queue_ms / 1e3)
                 self.metrics.stage.labels("decode").observe(result.timing.decode_ms / 1e3)
                 if result.history.reset:
                     self.metrics.resets.labels(result.history.reset_reason).inc()
                 self.metrics.frames.inc()
+            # the replay window keeps every mode (a re-send may ask for them); this reply shows them on request
             replies.append(result if all_modes else result.model_copy(update={"modes": None}))
         return replies
 
-    def _result(
-        self, sid: str, prepared: Prepared, admission: Admission, out: PlanOutput, total_ms: float, history_length: int
-    ) -> FrameResult:
-        """The reply for one planned frame, with every mode (a replay may ask for them later)."""
-        frame = prepared.frame
+    def _result(self, p: Planned, source: Source, store: StoreLabel) -> FrameResult:
+        """The reply for one planned frame, with every mode."""
+        frame, admission, out = p.prepared.frame, p.admission, p.output
         prior = np.cumsum(out.prior_trajectory, axis=-2)  # per-step offsets -> waypoints, (modes, steps, 2)
         final = np.cumsum(out.final_trajectory, axis=-2)
         cmd = frame.command
@@ -547,7 +514,7 @@ class PlanService:
             for m, name in enumerate(COMMANDS[: prior.shape[0]])
         }
         return FrameResult(
-            session_id=sid,
+            session_id=p.session_id,
             timestamp=t,
             command=COMMANDS[cmd],
             prior_waypoints=prior[cmd].tolist(),
@@ -557,19 +524,27 @@ class PlanService:
                 frames=slots,
                 reset=admission.reset,
                 reset_reason=admission.reset_reason,
-                history_length=history_length,
+                history_length=len(p.entries),
+                source=source,
+                store=store,
             ),
             timing=Timing(
-                decode_ms=prepared.decode_ms,
+                decode_ms=p.prepared.decode_ms,
                 queue_ms=out.queue_ms,
                 image_ms=out.image_ms,
                 bev_ms=out.bev_ms,
                 head_ms=out.head_ms,
-                total_ms=total_ms,
+                total_ms=p.total_ms,
                 batch_size=out.batch_size,
             ),
             model=self.model_ref,
         )
+
+
+def _relabel(result: FrameResult, source: Source, store: StoreLabel, replay: bool = False) -> FrameResult:
+    """``result`` with this request's ``history.source`` and ``history.store`` (and ``replay``)."""
+    history = result.history.model_copy(update={"source": source, "store": store})
+    return result.model_copy(update={"history": history, "replay": replay or result.replay})
 
 
 def _first_service_error(eg: BaseExceptionGroup) -> BaseException:

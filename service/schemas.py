@@ -22,15 +22,51 @@ intrinsics layout) live in ``service.validation``.
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from resworld.commands import COMMANDS  # index order of the model's modes
 
 # 1 .. 128 of [A-Za-z0-9_.:-], not all dots ("." and ".." are path segments, not ids)
 SESSION_ID_PATTERN = r"^\.*[A-Za-z0-9_:-][A-Za-z0-9_.:-]*$"
 SESSION_ID_MAX_LENGTH = 128
+SESSION_ID_TEXT = "session id: 1 to 128 of `A-Za-z0-9_.:-`, not all dots"
+_SESSION_ID = re.compile(SESSION_ID_PATTERN.removesuffix("$") + r"\Z")  # \Z: a trailing newline is no id
+
+
+def session_id_problem(value: str) -> str | None:
+    """What is wrong with ``value`` as a session id (``None``: nothing).
+
+    The one session-id rule: the request bodies, the path parameters and the websocket
+    routes all ask this, so a too-long id is told it is too long wherever it arrives.
+    """
+    if not value:
+        return "session id is empty; it needs 1 to 128 characters"
+    if len(value) > SESSION_ID_MAX_LENGTH:
+        return f"session id is too long: {len(value)} characters, at most {SESSION_ID_MAX_LENGTH}"
+    if _SESSION_ID.match(value) is None:
+        return "session id may hold only `A-Za-z0-9_.:-` and must not be all dots"
+    return None
+
+
+def check_session_id(value: str) -> str:
+    """``value`` if it is a valid session id; a pydantic error (code ``bad_session_id``) otherwise."""
+    problem = session_id_problem(value)
+    if problem is not None:
+        raise PydanticCustomError("session_id", problem)
+    return value
+
+
+# the JSON schema keeps the pattern and the bounds for clients and generated tests
+SESSION_ID_SCHEMA = {"pattern": SESSION_ID_PATTERN, "minLength": 1, "maxLength": SESSION_ID_MAX_LENGTH}
+SessionId = Annotated[
+    str,
+    AfterValidator(check_session_id),
+    Field(description=SESSION_ID_TEXT, json_schema_extra=SESSION_ID_SCHEMA),
+]
 ResetReason = Literal["session_start", "gap", "pose_jump", "client_reset", "evicted"]
 CommandName = Literal["right", "left", "straight"]
 
@@ -40,15 +76,6 @@ Matrix3 = Annotated[list[Vector3], Field(min_length=3, max_length=3)]
 Row4 = Annotated[list[Finite], Field(min_length=4, max_length=4)]
 Matrix4 = Annotated[list[Row4], Field(min_length=4, max_length=4)]
 EgoStatus = Annotated[list[Finite], Field(min_length=9, max_length=9)]
-SessionId = Annotated[
-    str,
-    Field(
-        pattern=SESSION_ID_PATTERN,
-        min_length=1,
-        max_length=SESSION_ID_MAX_LENGTH,
-        description="session id: 1 to 128 of `A-Za-z0-9_.:-`, not all dots",
-    ),
-]
 Waypoints = Annotated[list[list[float]], Field(description="(6, 2) cumulative waypoints, planning frame, metres")]
 
 

@@ -40,7 +40,7 @@ from typing import Any, AsyncIterator, Callable, Iterable, Sequence
 
 import numpy as np
 
-from service.engine import CachedFrame, FrameInput
+from service.types import CachedFrame, FrameInput
 from service.errors import Conflict, NotFound, Timeout, Unavailable
 
 
@@ -172,10 +172,6 @@ class History:
     @functools.cached_property
     def nbytes(self) -> int:
         return sum(e.nbytes for e in self.entries)
-
-    def check_order(self, timestamp: float, reset: bool, field: str) -> None:
-        """409 unless ``timestamp`` is newer than the newest frame (a client reset may restart time)."""
-        check_order(timestamp, self.last_timestamp, reset, field)
 
     def replay_of(self, timestamp: float, digest: str) -> Replay | None:
         """The committed frame this one re-sends (same timestamp and content), if it is in the window."""

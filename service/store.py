@@ -11,7 +11,7 @@ one session exactly one commits a step (:class:`StoreConflict`).
 
 What a store holds per session is what the replica caches (``docs/deploy.md``,
 "Store layout"): every cached frame as the engine's own lossless blob
-(:meth:`service.engine.CachedFrame.to_bytes`), and the session's metadata (counters,
+(:meth:`service.types.CachedFrame.to_bytes`), and the session's metadata (counters,
 dropped counts, the replay window). Keys carry the model hash, so a replica never
 reads another model's features.
 """
@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from service.engine import CachedFrame
+from service.types import CachedFrame
 from service.sessions import History, Replay
 
 

@@ -17,7 +17,7 @@ from pydantic import BaseModel, ValidationError
 
 from resworld.geometry import can_bus_row, check_rigid, pose_from_record
 from service.decode import decode_image, raw_pixels
-from service.engine import FrameInput
+from service.types import FrameInput
 from service.errors import InvalidInput, field_path
 from service.schemas import CameraInput, FrameBase
 

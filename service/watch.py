@@ -10,7 +10,7 @@ history frames' ego positions in the planning frame, a BEV feature heatmap, came
 thumbnails; ``docs/api.md``, "Watching a session") is built once per frame, on a
 worker thread, by the first watcher that sends it, and shared by the others.
 
-No web framework here; the websocket route is in :mod:`service.viewer`.
+No web framework here; the websocket route is in :mod:`service.routes.stream`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import collections
-import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -127,11 +126,6 @@ class WatchFrame:
     heatmap: np.ndarray | None
     bev_range: tuple[Sequence[float], Sequence[float]]
     _built: asyncio.Future | None = field(default=None, repr=False)
-
-    def with_history(self, **fields: Any) -> "WatchFrame":
-        """The same frame with ``result.history`` fields replaced (what the reply says too)."""
-        history = self.result.history.model_copy(update=fields)
-        return dataclasses.replace(self, result=self.result.model_copy(update={"history": history}), _built=None)
 
     def build(self) -> str:
         """The watch message as JSON text without ``dropped_frames`` (blocking: JPEG encoding)."""

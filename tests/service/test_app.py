@@ -515,15 +515,15 @@ def test_cpu_arena_defaults_by_model_size_and_the_setting_wins(warp_model, clien
     """Unset: on for tiny-size inputs, off from the official 256 x 704 up; an explicit setting wins."""
     from dataclasses import replace
 
-    from service.planner import PlanService
+    from service.loading import cpu_mem_arena
 
     client = client_factory(warp_model.model_dir, enable_cpu_mem_arena=setting)
     service = client.app.state.service
-    assert service.cpu_mem_arena() is (True if setting is None else setting)
+    assert cpu_mem_arena(service.settings, service.manifest) is (True if setting is None else setting)
     for session in service.engine.runtime.sessions.values():
-        assert session.get_session_options().enable_cpu_mem_arena is service.cpu_mem_arena()
+        assert session.get_session_options().enable_cpu_mem_arena is (True if setting is None else setting)
     official_size = replace(warp_model.manifest, image_height=256, image_width=704)
-    assert PlanService(service.settings, official_size).cpu_mem_arena() is (False if setting is None else setting)
+    assert cpu_mem_arena(service.settings, official_size) is (False if setting is None else setting)
 
 
 # --------------------------------------------------------------------------- bounds and finiteness
@@ -606,3 +606,183 @@ def test_replay_survives_the_request_encoding(warp_model, client_factory):
     assert two["final_waypoints"] == one["final_waypoints"] and two["timing"] == one["timing"]
     assert two["modes"] is None and one["modes"] is not None  # all_modes belongs to the request, not the frame
     assert metric(client, "resworld_replays_total") == 1 and metric(client, "resworld_frames_total") == 1
+
+
+# --------------------------------------------------------------------------- every wait answers 504 with its code
+
+
+@pytest.fixture
+def deadline_client(warp_model, client_factory):
+    """A ready client; each test below gives a request 0.3 s (``_short_deadline``) and holds one wait past it."""
+    return client_factory(warp_model.model_dir, max_batch_size=2)
+
+
+def _short_deadline(client, monkeypatch) -> None:
+    service = client.app.state.service
+    monkeypatch.setattr(service, "deadline_for", lambda arrival: arrival + 0.3)
+
+
+def _post(client, warp_model, frame, session_id: str):
+    return client.post("/v1/plan", json={"frames": [frame_json(frame, warp_model.cameras, session_id=session_id)]})
+
+
+def test_a_decode_past_the_deadline_is_504_decode_timeout(deadline_client, warp_model, monkeypatch):
+    service = deadline_client.app.state.service
+    release = threading.Event()
+    original = service._prepare_all
+
+    def stalled(frames):
+        assert release.wait(30), "the test never released the decoder"
+        return original(frames)
+
+    monkeypatch.setattr(service, "_prepare_all", stalled)
+    _short_deadline(deadline_client, monkeypatch)
+    f = drive(warp_model.cfg, [0.0], seed=40)[0]
+    try:
+        r = _post(deadline_client, warp_model, f, "slow-decode")
+    finally:
+        release.set()
+    assert (r.status_code, r.json()["error"]["code"]) == (504, "decode_timeout"), r.text
+    assert deadline_client.get("/v1/sessions/slow-decode").status_code == 404
+    assert metric(deadline_client, "resworld_failures_total", reason="decode_timeout") == 1
+
+
+def test_a_session_lock_held_past_the_deadline_is_504_session_busy(deadline_client, warp_model, monkeypatch):
+    frames = drive(warp_model.cfg, [0.0, 0.5], seed=41)
+    assert _post(deadline_client, warp_model, frames[0], "held").status_code == 200
+    before = deadline_client.get("/v1/sessions/held?digest=true").json()["digest"]
+    lock = deadline_client.app.state.service.store.get("held").lock
+    deadline_client.portal.call(lock.acquire)  # what another request of the session would hold
+    try:
+        with monkeypatch.context() as short:
+            _short_deadline(deadline_client, short)
+            r = _post(deadline_client, warp_model, frames[1], "held")
+    finally:
+        deadline_client.portal.call(lock.release)
+    assert (r.status_code, r.json()["error"]["code"]) == (504, "session_busy"), r.text
+    assert deadline_client.get("/v1/sessions/held?digest=true").json()["digest"] == before
+    assert _post(deadline_client, warp_model, frames[1], "held").status_code == 200
+
+
+def test_an_engine_past_the_deadline_is_504_timeout(deadline_client, warp_model, monkeypatch):
+    engine = deadline_client.app.state.service.engine
+    release, original = threading.Event(), engine.run_batch
+
+    def stalled(jobs):
+        assert release.wait(30), "the test never released the engine"
+        return original(jobs)
+
+    monkeypatch.setattr(engine, "run_batch", stalled)
+    _short_deadline(deadline_client, monkeypatch)
+    f = drive(warp_model.cfg, [0.0], seed=42)[0]
+    try:
+        r = _post(deadline_client, warp_model, f, "slow-engine")
+    finally:
+        release.set()
+    assert (r.status_code, r.json()["error"]["code"]) == (504, "timeout"), r.text
+    assert deadline_client.get("/v1/sessions/slow-engine").status_code == 404
+
+
+# --------------------------------------------------------------------------- one failing frame fails alone
+
+
+def test_a_batch_that_fails_reruns_job_by_job_and_only_the_bad_frame_errors(warp_model, client_factory, monkeypatch):
+    """Two requests share a batch; the engine fails on one frame: the other gets exactly a lone run's plan."""
+    client = client_factory(warp_model.model_dir, max_batch_size=2, max_queue_delay_ms=10_000.0)
+    engine = client.app.state.service.engine
+    good_frame, bad_frame = drive(warp_model.cfg, [0.0], seed=43)[0], drive(warp_model.cfg, [7.0], seed=44)[0]
+    original, sizes = engine.run_batch, []
+
+    def fails_on_one_frame(jobs):
+        sizes.append(len(jobs))
+        if any(job.frame.timestamp == bad_frame.timestamp for job in jobs):
+            raise RuntimeError("onnxruntime failed on one frame")
+        return original(jobs)
+
+    monkeypatch.setattr(engine, "run_batch", fails_on_one_frame)
+    replies: dict[str, object] = {}
+    threads = [
+        threading.Thread(target=lambda sid=sid, f=f: replies.__setitem__(sid, _post(client, warp_model, f, sid)))
+        for sid, f in (("good", good_frame), ("bad", bad_frame))
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sizes == [2, 1, 1], sizes  # the shared batch, then each job alone
+    bad, good_reply = replies["bad"], replies["good"]
+    assert (bad.status_code, bad.json()["error"]["code"]) == (500, "internal")
+    assert good_reply.status_code == 200, good_reply.text
+    monkeypatch.setattr(engine, "run_batch", original)
+    alone = _post(client, warp_model, good_frame, "alone").json()["results"][0]
+    together = good_reply.json()["results"][0]
+    assert together["final_waypoints"] == alone["final_waypoints"] and together["prior_waypoints"] == alone["prior_waypoints"]
+    assert client.get("/v1/sessions/bad").status_code == 404
+
+
+# --------------------------------------------------------------------------- one session-id rule, one bearer check
+
+
+def test_a_too_long_session_id_is_told_so_everywhere(strict, warp_model):
+    client, _ = strict
+    long_id = "x" * 200
+    body = {"frames": [good(strict, warp_model, session_id=long_id)]}
+    r = client.post("/v1/plan", json=body)
+    assert (r.status_code, r.json()["error"]["code"], r.json()["error"]["field"]) == (422, "bad_session_id", "frames[0].session_id")
+    assert "too long" in r.json()["error"]["message"]
+    for method in ("get", "delete"):
+        r = getattr(client, method)(f"/v1/sessions/{long_id}")
+        assert (r.status_code, r.json()["error"]["code"]) == (422, "bad_session_id")
+        assert "too long" in r.json()["error"]["message"], r.text
+    for kind in ("stream", "watch"):
+        with client.websocket_connect(f"/v1/sessions/{long_id}/{kind}") as ws:
+            error = json.loads(ws.receive_text())["error"]
+            assert error["code"] == "bad_session_id" and "too long" in error["message"]
+            assert ws.receive()["code"] == 1008
+
+
+def test_the_stream_takes_the_key_as_the_watch_does(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, api_key="k3y")
+    f = drive(warp_model.cfg, [0.0], seed=45)[0]
+    message = json.dumps(frame_json(f, warp_model.cameras))
+    with client.websocket_connect("/v1/sessions/k/stream?token=wrong") as ws:
+        assert json.loads(ws.receive_text())["error"]["code"] == "unauthorized"
+    for url, headers in (("/v1/sessions/k/stream?token=k3y", {}), ("/v1/sessions/k2/stream", {"Authorization": "Bearer k3y"})):
+        with client.websocket_connect(url, headers=headers) as ws:
+            ws.send_text(message)
+            assert "final_waypoints" in json.loads(ws.receive_text())
+
+
+# --------------------------------------------------------------------------- each route declares the errors it can give
+
+
+def test_openapi_declares_per_route_errors(strict):
+    client, _ = strict
+    paths = client.get("/openapi.json").json()["paths"]
+    declared = {(path, method): {int(code) for code in op["responses"] if code != "200"} for path, ops in paths.items() for method, op in ops.items()}
+    assert declared[("/healthz", "get")] == set()
+    assert declared[("/metrics", "get")] == set()
+    assert declared[("/readyz", "get")] == {503}
+    assert declared[("/v1/model", "get")] == {401}
+    assert declared[("/v1/sessions", "get")] == {401}
+    assert declared[("/v1/sessions/{session_id}", "get")] == {401, 404, 422}
+    assert declared[("/v1/sessions/{session_id}", "delete")] == {401, 404, 422, 503, 504}
+    for path in ("/v1/plan", "/plan"):
+        assert {400, 401, 408, 409, 413, 415, 422, 503, 504} <= declared[(path, "post")]
+    error = {"$ref": "#/components/schemas/ErrorResponse"}
+    assert paths["/v1/plan"]["post"]["responses"]["409"]["content"]["application/json"]["schema"] == error
+
+
+def test_the_manifest_accessors_the_service_reads(warp_model):
+    """What the service takes from the model config comes through typed accessors, with one default each."""
+    from dataclasses import replace
+
+    m = warp_model.manifest
+    bev = m.config["bev"]
+    assert m.bev_range == (tuple(bev["x_range"]), tuple(bev["y_range"]))
+    assert m.waypoint_steps == m.config["head"]["fut_steps"] == 6
+    assert m.waypoint_times_s == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    assert m.can_bus_wrap_yaw is m.config["can_bus_wrap_yaw"]
+    older = replace(m, config={})  # a config from before these fields
+    assert older.bev_range == ((-30.0, 30.0), (-15.0, 15.0)) and older.can_bus_wrap_yaw is True
+    assert older.waypoint_steps == 6  # the head graph's step axis

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from resworld.geometry import can_bus_row
-from service.engine import CachedFrame, FrameInput
+from service.types import CachedFrame, FrameInput
 from service.errors import Conflict, NotFound, Unavailable
 from service.sessions import History, HistoryPolicy, Replay, SessionStore, check_order, select_history
 from tests.conftest import pose
@@ -34,6 +36,17 @@ def stream(times: list[float], speed: float = 8.0) -> History:
         adm = h.admit(frame_at(t, speed * t), False, POLICY)
         h = h.with_frame(adm, cached(t, speed * t), POLICY)
     return h
+
+
+def test_the_session_table_and_the_store_load_without_onnxruntime():
+    """Reading and writing history needs no inference runtime (a fresh interpreter, so nothing is loaded yet)."""
+    code = (
+        "import sys, service.types, service.sessions, service.store; "
+        "loaded = [m for m in ('onnxruntime', 'service.engine', 'resworld_runtime.loader') if m in sys.modules]; "
+        "assert not loaded, loaded"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
 
 
 def test_keyframes_at_2hz():
@@ -115,13 +128,14 @@ def test_first_frame_is_a_session_start():
 def test_order():
     h = stream([0.0, 0.5])
     with pytest.raises(Conflict) as info:
-        h.check_order(0.5, False, "frames[0].timestamp")
+        check_order(0.5, h.last_timestamp, False, "frames[0].timestamp")
     assert (info.value.code, info.value.status, info.value.field) == ("duplicate_timestamp", 409, "frames[0].timestamp")
     with pytest.raises(Conflict) as info:
-        h.check_order(0.2, False, "f")
+        check_order(0.2, h.last_timestamp, False, "f")
     assert info.value.code == "out_of_order"
-    h.check_order(0.2, True, "f")  # a client reset restarts the clock
+    check_order(0.2, h.last_timestamp, True, "f")  # a client reset restarts the clock
     check_order(0.6, 0.5, False, "f")
+    check_order(0.0, None, False, "f")  # a session's first frame may have any time
 
 
 def test_digest_tracks_state():

@@ -1,0 +1,141 @@
+"""Request bodies in and replies out: size limits, deadlines, JSON or msgpack, parsing.
+
+The routes call these in order: :func:`is_msgpack` (415 for an unknown type),
+:func:`declared_length` (413 before a byte is read), :func:`read_body` (the limit and
+the deadline while it arrives), :func:`parse_off_loop` (400 for a body that is not
+JSON/msgpack at all, 422 naming the field otherwise), :func:`encode` (the reply in
+the encoding the client asked for).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from typing import Any
+
+import msgpack
+from fastapi import Request
+from fastapi.responses import Response
+from pydantic import BaseModel, ValidationError
+from starlette.requests import ClientDisconnect
+
+from service.errors import BadRequest, PayloadTooLarge, ServiceError, UnsupportedMediaType
+from service.limits import Ticket
+from service.validation import from_validation_error
+
+MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+PARSE_OFF_LOOP_BYTES = 256 * 1024  # larger bodies are parsed on a worker thread, not the event loop
+
+
+def declared_length(request: Request, limit: int) -> int:
+    """The body size the headers declare (0 for a chunked body); 413 over ``limit`` before reading."""
+    length = request.headers.get("content-length")
+    if length is None:
+        return 0
+    if not length.isdigit():
+        raise BadRequest(f"Content-Length {length!r} is not a byte count", "content-length", code="bad_content_length")
+    if int(length) > limit:
+        raise PayloadTooLarge(f"body of {length} bytes; the limit is {limit}")
+    return int(length)
+
+
+async def read_body(request: Request, limit: int, ticket: Ticket, deadline: float) -> bytes:
+    """The whole body, within ``limit`` bytes and by ``deadline`` (``time.perf_counter``).
+
+    A body that stalls gets 408 ``body_timeout`` and its connection is closed; a client
+    that goes away mid-body is recorded as ``client_disconnected`` (not an internal error).
+    """
+    chunks, size = [], 0
+    try:
+        async with asyncio.timeout(max(0.0, deadline - time.perf_counter())):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise PayloadTooLarge(f"body over the limit of {limit} bytes")
+                ticket.grow(size)
+                chunks.append(chunk)
+    except TimeoutError:
+        raise ServiceError(
+            f"the body did not arrive in time ({size} bytes received); the connection is closed",
+            code="body_timeout",
+            status=408,
+            headers={"Connection": "close"},
+        ) from None
+    except ClientDisconnect:
+        raise ServiceError("the client disconnected before its body arrived", code="client_disconnected", status=499) from None
+    return b"".join(chunks)
+
+
+def is_msgpack(content_type: str | None) -> bool:
+    """True for a msgpack body, False for JSON; 415 for anything else, a missing type included."""
+    kind = (content_type or "").split(";")[0].strip().lower()
+    if kind in MSGPACK_TYPES:
+        return True
+    if kind == "application/json" or kind.endswith("+json"):
+        return False
+    shown = repr(kind) if kind else "missing"
+    raise UnsupportedMediaType(
+        f"content type {shown}; send application/json or application/msgpack (also application/x-msgpack)", "content-type"
+    )
+
+
+def wants_msgpack(request: Request, binary: bool) -> bool:
+    """The reply's encoding: what ``Accept`` asks for, else the body's own."""
+    accept = (request.headers.get("accept") or "").lower()
+    if any(t in accept for t in MSGPACK_TYPES):
+        return True
+    if "application/json" in accept:
+        return False
+    return binary
+
+
+async def parse_off_loop(model: type[BaseModel], body: bytes, binary: bool) -> Any:
+    """:func:`parse`, on a worker thread for a large body so the event loop keeps serving."""
+    if len(body) > PARSE_OFF_LOOP_BYTES:
+        return await asyncio.to_thread(parse, model, body, binary)
+    return parse(model, body, binary)
+
+
+def parse(model: type[BaseModel], body: bytes, binary: bool) -> Any:
+    """Parse ``body`` into ``model``; 400 if it is not JSON/msgpack at all, 422 naming the field otherwise."""
+    if binary:
+        try:
+            data = msgpack.unpackb(body, raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}: {exc}", code="bad_msgpack") from None
+        try:
+            return model.model_validate(data)
+        except ValidationError as exc:
+            raise invalid(exc) from None
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        first = exc.errors(include_url=False, include_input=False)[0]
+        if first["type"] == "json_invalid":
+            raise BadRequest(f"body is not valid JSON: {first['msg']}", code="bad_json") from None
+        raise invalid(exc) from None
+
+
+def invalid(exc: ValidationError) -> ServiceError:
+    """A validation error as a client error; a frame list over the limit is 413, not 422."""
+    first = exc.errors(include_url=False, include_input=False)[0]
+    if first["type"] == "too_long" and tuple(first["loc"]) == ("frames",):
+        limit = (first.get("ctx") or {}).get("max_length")
+        return PayloadTooLarge(f"more than {limit} frames in one request", "frames", code="too_many_frames")
+    return from_validation_error(exc)
+
+
+def encode(reply: BaseModel, binary: bool) -> Response:
+    """``reply`` as msgpack or JSON."""
+    if binary:
+        return Response(msgpack.packb(reply.model_dump(), use_bin_type=True), media_type="application/msgpack")
+    return Response(reply.model_dump_json(), media_type="application/json")
+
+
+def encode_message(payload: BaseModel | dict[str, Any], binary: bool) -> bytes | str:
+    """One websocket message: msgpack bytes or JSON text."""
+    if binary:
+        body = payload.model_dump() if isinstance(payload, BaseModel) else payload
+        return msgpack.packb(body, use_bin_type=True)
+    return payload.model_dump_json() if isinstance(payload, BaseModel) else json.dumps(payload)
