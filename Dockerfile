@@ -1,6 +1,9 @@
 # ResWorld Serve: multi-stage image.
 #   build:   docker build -t resworld-serve .
 #   run:     docker run -p 8000:8000 resworld-serve
+#            docker run -e RESWORLD_PORT=9000 -e RESWORLD_MAX_BATCH_SIZE=4 -p 9000:9000 resworld-serve
+# The service reads its settings from RESWORLD_* variables: CMD passes no flags, so the
+# ENV line below and `docker run -e` decide, and the health check asks RESWORLD_PORT.
 # Stage 1 exports the shipped weights to ONNX (needs torch); stage 2 is the runtime
 # (onnxruntime, FastAPI, the Redis/Valkey store client; no torch) with the exported
 # model baked in. deploy/k8s runs this image (docs/deploy.md).
@@ -45,5 +48,5 @@ USER resworld
 ENV RESWORLD_MODEL_DIR=/model RESWORLD_HOST=0.0.0.0 RESWORLD_PORT=8000
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
-  CMD python -c "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"
-CMD ["resworld", "serve", "--model-dir", "/model", "--host", "0.0.0.0", "--port", "8000"]
+  CMD python -c "import os, sys, urllib.request; url = 'http://127.0.0.1:' + os.environ.get('RESWORLD_PORT', '8000') + '/readyz'; sys.exit(0 if urllib.request.urlopen(url, timeout=4).status == 200 else 1)"
+CMD ["resworld", "serve"]

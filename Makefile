@@ -20,6 +20,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 test: venv system-deps
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q -m "not slow"
 
 test-all: venv
@@ -28,7 +29,7 @@ test-all: venv
 # Export the shipped weights once (again only when the weights or the code change).
 export: $(MODEL_DIR)/manifest.json
 
-$(MODEL_DIR)/manifest.json: $(VENV)/.installed $(wildcard $(WEIGHTS)) $(wildcard model/*.py export/*.py)
+$(MODEL_DIR)/manifest.json: $(VENV)/.installed $(wildcard $(WEIGHTS)) $(wildcard model/*.py export/*.py resworld/*.py resworld_runtime/*.py)
 	@if [ -f $(WEIGHTS) ]; then \
 	  $(VENV)/bin/resworld export --config $(CONFIG) --checkpoint $(WEIGHTS) --out $(MODEL_DIR); \
 	else \
@@ -68,7 +69,7 @@ bench: venv
 # The store write-through, failover and 1-vs-2-replica measurements: docs/FLEET.md + docs/fleet.json.
 .PHONY: bench-fleet
 bench-fleet: export system-deps
-	$(PY) -m bench.fleet --model-dir $(MODEL_DIR)
+	$(VENV)/bin/resworld bench fleet --model-dir $(MODEL_DIR)
 
 # Soak (closed loop, SOAK_SESSIONS for SOAK_S) then open-loop overload (OVERLOAD x capacity
 # for OVERLOAD_S) on a server it starts itself: docs/SOAK.md + docs/soak.json.
@@ -81,8 +82,16 @@ SOAK_MD ?= docs/SOAK.md
 SOAK_JSON ?= docs/soak.json
 .PHONY: soak
 soak: export
-	$(PY) -m bench.soak --model-dir $(MODEL_DIR) --sessions $(SOAK_SESSIONS) --soak-s $(SOAK_S) \
+	$(VENV)/bin/resworld bench soak --model-dir $(MODEL_DIR) --sessions $(SOAK_SESSIONS) --soak-s $(SOAK_S) \
 	  --overload $(OVERLOAD) --overload-s $(OVERLOAD_S) --markdown $(SOAK_MD) --json $(SOAK_JSON)
 
 clean:
 	rm -rf artifacts .pytest_cache
+
+# Closed-loop driving of the shipped model and its baselines (docs/driving.md): DRIVE_SCENES episodes of the held-out DRIVE_SEED.
+DRIVE_SCENES ?= 8
+DRIVE_SEED ?= 1
+.PHONY: drive
+drive: export
+	$(VENV)/bin/resworld drive --model-dir $(MODEL_DIR) --scenes $(DRIVE_SCENES) --seed $(DRIVE_SEED) --workers 2 --pdm-every 4 \
+	  --json artifacts/drive/drive.json --markdown artifacts/drive/drive.md --out artifacts/drive

@@ -2,6 +2,8 @@
 
     resworld bench --write-docs              # the full run: docs/benchmarks.json + docs/BENCHMARKS.md
     resworld bench --smoke --json /tmp/b.json  # a check of the code: /tmp/b.json + /tmp/b.md
+    resworld bench soak ...                  # the soak and overload run: docs/SOAK.md (bench/soak.py)
+    resworld bench fleet ...                 # the store, failover and replica runs: docs/FLEET.md (bench/fleet.py)
 
 Only ``--write-docs`` writes the committed pages in docs/, and a smoke run may not
 (its numbers are not measurements); any other run writes its Markdown beside its
@@ -31,8 +33,21 @@ def _sections(text: str) -> tuple[str, ...]:
     return names
 
 
+# resworld bench <name>: the runs that write their own pages, each module with add_arguments(parser) and run_command(args)
+RUNS: dict[str, tuple[str, str]] = {
+    "soak": ("bench.soak", "closed-loop soak, then open-loop overload, on a server it starts: docs/SOAK.md + docs/soak.json"),
+    "fleet": ("bench.fleet", "store write-through, failover and one vs two replicas: docs/FLEET.md + docs/fleet.json"),
+}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    import importlib
+
     from bench.suite import SECTIONS
+
+    runs = parser.add_subparsers(dest="run", metavar="{soak,fleet}", help="a run of its own (without one: the suite)")
+    for name, (module, text) in RUNS.items():
+        importlib.import_module(module).add_arguments(runs.add_parser(name, help=text, description=text))
 
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, one repetition, no official config (about a minute)")
     parser.add_argument("--json", default=None, metavar="FILE", help=f"write the whole run as JSON here (--write-docs: {DOCS_JSON})")
@@ -45,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="threads for PyTorch, onnxruntime and the server (default: physical cores)")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per measurement (default 10, smoke 1)")
     parser.add_argument("--cache-dir", default="artifacts/bench", help="exports, quantised graphs, synthetic data (default %(default)s)")
-    parser.add_argument("--tiny-checkpoint", default=None,
+    parser.add_argument("--checkpoint", default=None,
                         help=f"tiny weights (default {DEFAULT_CHECKPOINT} when it exists, else a seeded random init)")
     parser.add_argument("--ort-config", action="append", type=_entry, default=[], metavar="KEY=VALUE",
                         help="onnxruntime session config entry for every session of the run, servers included "
@@ -76,7 +91,7 @@ def command_line(args: argparse.Namespace) -> str:
         parts += ["--markdown", markdown_path]
     if tuple(args.sections) != tuple(SECTIONS):
         parts += ["--sections", ",".join(args.sections)]
-    for flag, value in (("--threads", args.threads), ("--repeats", args.repeats), ("--tiny-checkpoint", args.tiny_checkpoint)):
+    for flag, value in (("--threads", args.threads), ("--repeats", args.repeats), ("--checkpoint", args.checkpoint)):
         if value is not None:
             parts += [flag, str(value)]
     if args.cache_dir != "artifacts/bench":
@@ -110,6 +125,10 @@ def output_paths(args: argparse.Namespace) -> tuple[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.run is not None:
+        import importlib
+
+        return int(importlib.import_module(RUNS[args.run][0]).run_command(args))
     from bench.machine import default_threads
     from bench.report import markdown
     from bench.suite import BenchOptions, run_suite
@@ -119,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"resworld bench: error: {exc}", file=sys.stderr)
         return 2
-    checkpoint = Path(args.tiny_checkpoint) if args.tiny_checkpoint else (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
     if checkpoint is not None and not checkpoint.is_file():
         print(f"resworld bench: no checkpoint {checkpoint}", file=sys.stderr)
         return 2

@@ -1,7 +1,7 @@
 """``make bench-fleet``: what session state outside the process costs, measured side by side.
 
-    python -m bench.fleet --model-dir artifacts/tiny                 # docs/FLEET.md + docs/fleet.json
-    python -m bench.fleet --rounds 5 --load-s 8 --markdown /tmp/f.md --json /tmp/f.json   # a quick check
+    resworld bench fleet --model-dir artifacts/tiny                 # docs/FLEET.md + docs/fleet.json
+    resworld bench fleet --rounds 5 --load-s 8 --markdown /tmp/f.md --json /tmp/f.json   # a quick check
 
 Three measurements, each against its baseline in the same run:
 
@@ -30,6 +30,7 @@ import itertools
 import json
 import os
 import platform
+import shlex
 import signal
 import statistics
 import sys
@@ -320,28 +321,45 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.fleet", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model-dir", type=Path, default=FleetBenchConfig.model_dir)
-    parser.add_argument("--rounds", type=int, default=FleetBenchConfig.rounds)
-    parser.add_argument("--failovers", type=int, default=FleetBenchConfig.failovers)
-    parser.add_argument("--sessions", type=int, default=FleetBenchConfig.sessions)
-    parser.add_argument("--load-s", type=float, default=FleetBenchConfig.load_s)
-    parser.add_argument("--load-rounds", type=int, default=FleetBenchConfig.load_rounds)
-    parser.add_argument("--markdown", type=Path, default=Path("docs/FLEET.md"))
-    parser.add_argument("--json", type=Path, default=Path("docs/fleet.json"))
-    args = parser.parse_args(argv)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``resworld bench fleet`` (also ``python -m bench.fleet``)."""
+    parser.add_argument("--model-dir", type=Path, default=FleetBenchConfig.model_dir, help="exported model (default %(default)s)")
+    parser.add_argument("--rounds", type=int, default=FleetBenchConfig.rounds, help="store-write rounds (default %(default)s)")
+    parser.add_argument("--failovers", type=int, default=FleetBenchConfig.failovers, help="replicas killed (default %(default)s)")
+    parser.add_argument("--sessions", type=int, default=FleetBenchConfig.sessions, help="load sessions (default %(default)s)")
+    parser.add_argument("--load-s", type=float, default=FleetBenchConfig.load_s, help="load length per round, s (default %(default)s)")
+    parser.add_argument("--load-rounds", type=int, default=FleetBenchConfig.load_rounds, help="(default %(default)s)")
+    parser.add_argument("--markdown", type=Path, default=Path("docs/FLEET.md"), help="(default %(default)s)")
+    parser.add_argument("--json", type=Path, default=Path("docs/fleet.json"), help="(default %(default)s)")
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The command that reproduces this run, every flag spelled out (the page's first line quotes it)."""
+    parts = ["resworld", "bench", "fleet"]
+    for name in ("model_dir", "rounds", "failovers", "sessions", "load_s", "load_rounds", "markdown", "json"):
+        value = getattr(args, name)
+        parts += ["--" + name.replace("_", "-"), f"{value:g}" if isinstance(value, float) else str(value)]
+    return shlex.join(parts)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``resworld bench fleet``: run, then write the Markdown page and the JSON."""
     try:
-        cfg = FleetBenchConfig(model_dir=args.model_dir, rounds=args.rounds, failovers=args.failovers, sessions=args.sessions,
+        cfg = FleetBenchConfig(model_dir=Path(args.model_dir), rounds=args.rounds, failovers=args.failovers, sessions=args.sessions,
                                load_s=args.load_s, load_rounds=args.load_rounds)  # fmt: skip
     except ValueError as exc:
-        print(f"bench.fleet: {exc}", file=sys.stderr)
+        print(f"resworld bench fleet: {exc}", file=sys.stderr)
         return 2
     doc = run(cfg, log=lambda line: print(line, file=sys.stderr, flush=True))
-    command = "python -m bench.fleet " + " ".join(argv if argv is not None else sys.argv[1:])
-    args.json.write_text(json.dumps(doc, indent=2) + "\n")
-    args.markdown.write_text(markdown(doc, command.strip()))
+    Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+    Path(args.markdown).write_text(markdown(doc, command_line(args)))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="resworld bench fleet", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run_command(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

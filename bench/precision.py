@@ -391,6 +391,6 @@ def markdown_precision(result: dict[str, Any]) -> list[str]:
     weights = {c["weights"] for c in result["configs"].values()}
     if any(w.startswith("random-init") for w in weights):
         lines.append("A random-init model's metrics say nothing about driving; with random weights only the waypoint "
-                     "difference is a meaningful accuracy cost. Pass `--tiny-checkpoint` (or ship `weights/tiny.safetensors`) "
+                     "difference is a meaningful accuracy cost. Pass `--checkpoint` (or ship `weights/tiny.safetensors`) "
                      "for the metric change of a trained model.")
     return lines

@@ -22,7 +22,7 @@ TARGETS: dict[str, tuple[str, float, str]] = {
     "stateful_vs_stateless_warp_tiny": (">=", 2.5, "the same, warp, tiny"),
     "stateful_vs_stateless_project_tiny": (">=", 1.8, "the same, project, tiny"),
     "service_overhead_pct": ("<=", 5.0, "service overhead <= 5 % of model time, concurrency 1, binary encoding (official)"),
-    "service_overhead_pct_tiny": ("<=", 10.0, "service overhead <= 10 % of the tiny model time (about 20 ms per frame)"),
+    "service_overhead_pct_tiny": ("<=", 10.0, "service overhead <= 10 % of the tiny model time"),
     "image_stage_pct_of_peak": (">=", 70.0, "image stage (official) >= 70 % of measured fp32 matmul peak"),
     "tiny_frame_pct_of_peak": (">=", 50.0, "the served tiny warp frame (engine, stateful) >= 50 % of the measured fp32 peak"),
     "int8_speedup": (">=", 2.0, "int8 >= 2x fp32, accuracy cost stated"),

@@ -1,7 +1,7 @@
 """``make soak``: a long closed-loop soak, then an open-loop overload, on the shipped model.
 
-    python -m bench.soak --model-dir artifacts/tiny                      # 16 sessions x 10 min, then 4x capacity x 1 min
-    python -m bench.soak --soak-s 20 --overload-s 10 --markdown /tmp/soak.md --json /tmp/soak.json   # a quick check
+    resworld bench soak --model-dir artifacts/tiny                      # 16 sessions x 10 min, then 4x capacity x 1 min
+    resworld bench soak --soak-s 20 --overload-s 10 --markdown /tmp/soak.md --json /tmp/soak.json   # a quick check
 
 Starts ``resworld serve`` itself (``resworld_fleet.process.ServerProcess``) on an exported
 model directory and drives it with the load tester (``clients.loadtest``):
@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -177,8 +178,8 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``resworld bench soak`` (also ``python -m bench.soak``)."""
     d = SoakConfig()
     parser.add_argument("--model-dir", default=str(d.model_dir), help="exported model (default %(default)s)")
     parser.add_argument("--sessions", type=int, default=d.sessions, help="closed-loop soak sessions (default %(default)s)")
@@ -191,20 +192,38 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=d.threads, help="server onnxruntime intra-op threads (default %(default)s)")
     parser.add_argument("--markdown", default="docs/SOAK.md", help="(default %(default)s)")
     parser.add_argument("--json", default="docs/soak.json", help="(default %(default)s)")
-    args = parser.parse_args(argv)
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The command that reproduces this run, every flag spelled out (the page's first line quotes it)."""
+    flags = ("model_dir", "sessions", "soak_s", "window_s", "overload", "overload_s", "deadline_s", "warmup_s", "threads", "markdown", "json")
+    parts = ["resworld", "bench", "soak"]
+    for name in flags:
+        value = getattr(args, name)
+        parts += ["--" + name.replace("_", "-"), f"{value:g}" if isinstance(value, float) else str(value)]
+    return shlex.join(parts)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``resworld bench soak``: run, then write the Markdown page and the JSON."""
     try:
         cfg = SoakConfig(model_dir=Path(args.model_dir), sessions=args.sessions, soak_s=args.soak_s, window_s=args.window_s,
                          overload=args.overload, overload_s=args.overload_s, deadline_s=args.deadline_s,
                          warmup_s=args.warmup_s, threads=args.threads)
     except ValueError as exc:
-        print(f"bench.soak: {exc}", file=sys.stderr)
+        print(f"resworld bench soak: {exc}", file=sys.stderr)
         return 2
     doc = run(cfg, log=lambda line: print(line, file=sys.stderr, flush=True))
-    command = "python -m bench.soak " + " ".join(argv if argv is not None else sys.argv[1:])
     Path(args.json).write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
-    Path(args.markdown).write_text(markdown(doc, command.strip()))
+    Path(args.markdown).write_text(markdown(doc, command_line(args)))
     print(f"wrote {args.markdown} and {args.json}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="resworld bench soak", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run_command(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

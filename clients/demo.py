@@ -1,10 +1,11 @@
 """``resworld demo``: the service on the shipped model, synthetic scenes streamed to it in real time, the viewer.
 
 Starts ``resworld serve`` (:class:`resworld_fleet.process.ServerProcess`) on ``--model-dir``
-(exported first from ``weights/tiny.safetensors`` when the directory holds no model,
-as ``make export`` does), then drives synthetic scenes (``resworld_data.world``) through it
-at their own clock, one session per scene, in a loop, and prints the viewer URL.
-Ctrl-C stops the stream and the server.
+(exported first from ``--checkpoint``, ``weights/tiny.safetensors`` by default, when the
+directory holds no model, as ``make export`` does), then drives synthetic scenes
+(``resworld_data.world``) through it at their own clock, one session per scene, in a loop,
+and prints the viewer URL. The frames go only to the server it started: another server
+already on ``--port`` is an error, not a target. Ctrl-C stops the stream and the server.
 """
 
 from __future__ import annotations
@@ -18,21 +19,22 @@ from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL_DIR = ROOT / "artifacts" / "tiny"
-DEFAULT_WEIGHTS = ROOT / "weights" / "tiny.safetensors"
-RATES = {"2hz": "keyframe", "12hz": "12hz"}  # --rate -> the world's stream name
+DEFAULT_CHECKPOINT = ROOT / "weights" / "tiny.safetensors"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from resworld_data.world.cli import frame_rate_hz
+
     parser.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="exported model (exported here first if missing)")
-    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS, help="checkpoint to export when --model-dir has no model")
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT, help="checkpoint to export when --model-dir has no model")
     parser.add_argument("--port", type=int, default=8000, help="port the service listens on (127.0.0.1)")
     parser.add_argument("--scenes", type=int, default=3, help="distinct synthetic scenes, streamed one after another in a loop")
-    parser.add_argument("--rate", choices=sorted(RATES), default="2hz", help="frame rate of the stream")
+    parser.add_argument("--frame-rate-hz", type=frame_rate_hz, default=2.0, metavar="{2,12}", help="frame rate of the stream (default 2)")
     parser.add_argument("--duration-s", type=float, default=20.0, help="length of each scene")
     parser.add_argument("--loops", type=int, default=0, help="passes over the scenes (0: until Ctrl-C)")
 
 
-def ensure_export(model_dir: Path, weights: Path, log: Callable[[str], None] = print) -> None:
+def ensure_export(model_dir: Path, checkpoint: Path, log: Callable[[str], None] = print) -> None:
     """Export the tiny model to ``model_dir`` unless it already holds one (the Makefile's ``export`` target)."""
     if (model_dir / "manifest.json").is_file():
         return
@@ -40,10 +42,10 @@ def ensure_export(model_dir: Path, weights: Path, log: Callable[[str], None] = p
 
     parser = argparse.ArgumentParser()
     export_cli.add_arguments(parser)
-    if weights.is_file():
-        argv = ["--config", "tiny", "--checkpoint", str(weights), "--out", str(model_dir)]
+    if checkpoint.is_file():
+        argv = ["--checkpoint", str(checkpoint), "--out", str(model_dir)]
     else:
-        log(f"no {weights}: exporting a seeded random-init tiny model (GET /v1/model says trained: false)")
+        log(f"no {checkpoint}: exporting a seeded random-init tiny model (GET /v1/model says trained: false)")
         argv = ["--config", "tiny", "--random-init", "--seed", "0", "--out", str(model_dir)]
     code = export_cli.run(parser.parse_args(argv))
     if code:
@@ -53,7 +55,7 @@ def ensure_export(model_dir: Path, weights: Path, log: Callable[[str], None] = p
 def stream_scenes(
     url: str,
     scenes: int,
-    rate: str,
+    frame_rate_hz: float,
     duration_s: float,
     loops: int = 0,
     sleep: Callable[[float], None] = time.sleep,
@@ -68,6 +70,7 @@ def stream_scenes(
     from clients import ResWorldClient
     from clients.sdk import frame_from_world
     from resworld_data.world import RenderConfig, Scene
+    from resworld_data.world.cli import stream_name
 
     with ResWorldClient(url) as client:
         model = client.model()
@@ -78,7 +81,7 @@ def stream_scenes(
             for i, scene in enumerate(worlds):
                 session = f"demo-{i}"
                 start, first_t = clock(), None
-                for frame in scene.frames(RATES[rate], render=render):
+                for frame in scene.frames(stream_name(frame_rate_hz), render=render):
                     first_t = frame.timestamp if first_t is None else first_t
                     wait = start + (frame.timestamp - first_t) - clock()
                     if wait > 0:
@@ -96,13 +99,20 @@ def run(args: argparse.Namespace) -> int:
     if args.scenes < 1:
         print("resworld demo: --scenes must be >= 1", file=sys.stderr)
         return 2
-    ensure_export(args.model_dir, args.weights)
+    ensure_export(args.model_dir, args.checkpoint)
+    server = ServerProcess(args.model_dir, port=args.port)
     try:
-        with ServerProcess(args.model_dir, port=args.port) as server:
-            print(f"viewer: {server.url}/viewer?session_id=demo-0   (sessions demo-0 .. demo-{args.scenes - 1}; Ctrl-C stops)", flush=True)
-            stream_scenes(server.url, args.scenes, args.rate, args.duration_s, args.loops)
+        server.__enter__()
+    except (RuntimeError, TimeoutError) as exc:  # the port is someone else's, or the server did not come up
+        print(f"resworld demo: --port {args.port}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        print(f"viewer: {server.url}/viewer?session_id=demo-0   (sessions demo-0 .. demo-{args.scenes - 1}; Ctrl-C stops)", flush=True)
+        stream_scenes(server.url, args.scenes, args.frame_rate_hz, args.duration_s, args.loops)
     except KeyboardInterrupt:
         print("\nstopped", file=sys.stderr)
+    finally:
+        server.__exit__(None, None, None)
     return 0
 
 

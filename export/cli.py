@@ -1,7 +1,7 @@
 """``resworld export``: a model to three ONNX stage graphs plus ``manifest.json``.
 
     resworld export --config tiny --random-init --seed 0 --out artifacts/tiny
-    resworld export --config official --checkpoint weights/official.safetensors --out artifacts/official
+    resworld export --checkpoint weights/official.safetensors --out artifacts/official   # the config it holds
     resworld export --config tiny --random-init --out artifacts/tiny-old --opset 14 --deform-op decomposed
 
 Exit status: 0 on success; 1 when the export or its validation fails (typed error,
@@ -19,7 +19,9 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from export.patches import DEFORM_OPS
 
-    parser.add_argument("--config", required=True, choices=["tiny", "official"], help="named network config")
+    parser.add_argument("--config", default=None, choices=["tiny", "official"],
+                        help="named network config: needed with --random-init; with --checkpoint the one it holds is used "
+                        "(given, it must match)")
     weights = parser.add_mutually_exclusive_group(required=True)
     weights.add_argument("--checkpoint", type=Path, help="safetensors checkpoint (config embedded in its metadata)")
     weights.add_argument("--random-init", action="store_true", help="export a seeded random-init model")
@@ -65,10 +67,12 @@ def run(args: argparse.Namespace) -> int:
             cfg, model = load_checkpoint(args.checkpoint)
         except ValueError as exc:  # model.checkpoint.CheckpointError
             return _fail(2, str(exc))
-        if cfg.name != args.config:
+        if args.config is not None and cfg.name != args.config:
             return _fail(2, f"--config {args.config} but {args.checkpoint} holds a {cfg.name!r} model")
         source, trained, file_sha = f"checkpoint {args.checkpoint.name}", True, sha256_file(args.checkpoint)
     else:
+        if args.config is None:
+            return _fail(2, "--config: required with --random-init (tiny or official)")
         cfg, model = get_config(args.config), None
         source, trained, file_sha = f"random-init seed {args.seed}", False, None
 

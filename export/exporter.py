@@ -235,7 +235,7 @@ def _strip_node_metadata(model: onnx.ModelProto) -> bool:
     """Drop dynamo's per-node debug metadata (stack traces with absolute source paths).
 
     They make the file, and so its sha256, depend on where the checkout lives and
-    add ~30 % to small graphs; nothing at runtime reads them.
+    enlarge it (docs/export.md); nothing at runtime reads them.
     """
     stripped = False
     for node in model.graph.node:

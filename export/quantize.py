@@ -39,8 +39,7 @@ from typing import Any
 import numpy as np
 
 from resworld_runtime.manifest import GRAPH_NAMES, Manifest, sha256_file
-from resworld_runtime.offline import RunGraph, plan_offline
-from model.evaluate import INPUT_KEYS  # numpy-only at import
+from resworld_runtime.offline import INPUT_KEYS, RunGraph, plan_offline
 
 QUANT_OPS = ("Conv",)
 QUANT_FORMATS = ("qdq", "qoperator")
@@ -195,7 +194,7 @@ class _DropMessages(logging.Filter):
 
 def quantize_graph(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]], recipe: Recipe | None = None) -> None:
     """Static quantisation of one graph by ``recipe`` (the exporter already folded BatchNorm into the
-    convs, so ``quant_pre_process`` adds nothing here but a 60 % higher peak memory on official)."""
+    convs, so ``quant_pre_process`` would add nothing here but peak memory: docs/export.md)."""
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     recipe = recipe or Recipe()

@@ -9,9 +9,9 @@ graph, so a reader of an export knows what its graphs are.
 
 ``einsum_to_matmul``  the image stage's lift ``einsum("mkhw,mchw->mckw")`` (depth
                       distribution x context features) as Transpose, MatMul,
-                      Transpose: onnxruntime's Einsum kernel took 0.6 ms of the
-                      tiny image stage's 11 ms for 1 MFLOP; the MatMul form sums
-                      over ``h`` in the same order (identical outputs measured).
+                      Transpose: onnxruntime's Einsum kernel is slow for so few
+                      FLOPs (its cost: docs/export.md); the MatMul form sums
+                      over ``h`` in the same order (identical outputs).
 ``gather_channels``   Transpose (swap axes 0 and k), GatherND with constant indices
                       on axis 0, the same Transpose back (the exporter's RGB -> BGR
                       flip) as one Gather on axis k: two full-image copies fewer.

@@ -67,27 +67,43 @@ def _rename(key: str) -> str:
     return key
 
 
+def compare_state_dict(state_dict: dict[str, torch.Tensor], model: torch.nn.Module) -> ConversionReport:
+    """Every key of ``state_dict`` that ``model`` lacks, every model key it lacks, every shape that differs."""
+    target = model.state_dict()
+    report = ConversionReport()
+    report.missing = [k for k in target if k not in state_dict]
+    report.unexpected = [k for k in state_dict if k not in target]
+    report.mismatched = [
+        (k, tuple(v.shape), tuple(target[k].shape))
+        for k, v in state_dict.items()
+        if k in target and tuple(v.shape) != tuple(target[k].shape)
+    ]
+    return report
+
+
 def checkpoint_filter_fn(
     state_dict: dict[str, torch.Tensor], model: torch.nn.Module
 ) -> tuple[dict[str, torch.Tensor], ConversionReport]:
-    """Map a foreign state_dict onto ``model``'s keys; report every difference."""
-    target = model.state_dict()
-    report = ConversionReport()
-    out: dict[str, torch.Tensor] = {}
+    """Map a foreign state_dict onto ``model``'s keys; report every difference.
+
+    Keys are renamed first, then compared with :func:`compare_state_dict`; an
+    unexpected key is reported as the file spells it. The returned dict holds the
+    tensors that fit, cast to the model's dtypes.
+    """
+    renamed: dict[str, torch.Tensor] = {}
+    original: dict[str, str] = {}
     for key, value in state_dict.items():
         if not isinstance(value, torch.Tensor):
             raise CheckpointError(f"entry {key!r} is a {type(value).__name__}, not a tensor")
         new = _rename(key)
-        if new != key:
-            report.renamed.append((key, new))
-        if new not in target:
-            report.unexpected.append(key)
-            continue
-        if tuple(value.shape) != tuple(target[new].shape):
-            report.mismatched.append((new, tuple(value.shape), tuple(target[new].shape)))
-            continue
-        out[new] = value.to(target[new].dtype)
-    report.missing = [k for k in target if k not in out and k not in {m for m, _, _ in report.mismatched}]
+        renamed[new] = value
+        original[new] = key
+    report = compare_state_dict(renamed, model)
+    report.renamed = [(old, new) for new, old in original.items() if new != old]
+    report.unexpected = [original[k] for k in report.unexpected]
+    target = model.state_dict()
+    rejected = {k for k, _, _ in report.mismatched}
+    out = {k: v.to(target[k].dtype) for k, v in renamed.items() if k in target and k not in rejected}
     return out, report
 
 
@@ -178,20 +194,6 @@ class CheckpointMismatchError(CheckpointError):
     def __init__(self, path: str | Path, report: ConversionReport):
         self.report = report
         super().__init__(f"{path}: state_dict does not fit the model:\n  " + "\n  ".join(report.lines()))
-
-
-def compare_state_dict(state_dict: dict[str, torch.Tensor], model: torch.nn.Module) -> ConversionReport:
-    """Every key of ``state_dict`` that ``model`` lacks, every model key it lacks, every shape that differs."""
-    target = model.state_dict()
-    report = ConversionReport()
-    report.missing = [k for k in target if k not in state_dict]
-    report.unexpected = [k for k in state_dict if k not in target]
-    report.mismatched = [
-        (k, tuple(v.shape), tuple(target[k].shape))
-        for k, v in state_dict.items()
-        if k in target and tuple(v.shape) != tuple(target[k].shape)
-    ]
-    return report
 
 
 def load_checkpoint(path: str | Path) -> tuple[ResWorldConfig, ResWorld]:

@@ -15,11 +15,13 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="checkpoint (.safetensors) or exported model directory")
+    model = parser.add_mutually_exclusive_group(required=True)
+    model.add_argument("--checkpoint", type=Path, help="a .safetensors checkpoint, run in PyTorch")
+    model.add_argument("--model-dir", type=Path, help="an exported model directory (manifest.json), run through onnxruntime")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--data", help="synthetic dataset directory")
     source.add_argument("--nuscenes", metavar="DATAROOT", help="a nuScenes tree: L2 on one scene, inputs as the released pipeline builds them")
-    parser.add_argument("--version", default="v1.0-mini", help="nuScenes table directory (default %(default)s)")
+    parser.add_argument("--nuscenes-version", default="v1.0-mini", help="nuScenes table directory (default %(default)s)")
     parser.add_argument("--scene", default=None, help="nuScenes scene name (with --nuscenes)")
     parser.add_argument("--can-bus-dir", default=None, help="CAN-bus expansion directory (default <dataroot>/can_bus)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the scene's first N samples")
@@ -37,7 +39,15 @@ def run(args: argparse.Namespace) -> int:
     from resworld_data.samples import SampleTable
     from model.evaluate import evaluate, load_planner, markdown_table
 
-    planner, config = load_planner(args.model, args.threads)
+    import sys
+
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        print(f"resworld eval: --checkpoint {args.checkpoint}: no such file", file=sys.stderr)
+        return 2
+    if args.model_dir is not None and not (args.model_dir / "manifest.json").is_file():
+        print(f"resworld eval: --model-dir {args.model_dir}: no manifest.json (an exported model directory)", file=sys.stderr)
+        return 2
+    planner, config = load_planner(args.checkpoint or args.model_dir, args.threads)
     if args.nuscenes is not None:
         return _run_nuscenes(args, planner, config)
     dataset = SynthDataset(args.data)
@@ -65,7 +75,7 @@ def _run_nuscenes(args: argparse.Namespace, planner, config) -> int:
         print("resworld eval: --nuscenes needs --scene", file=sys.stderr)
         return 2
     try:
-        samples = released_samples(NuScenesTables(args.nuscenes, args.version), args.scene, config, args.can_bus_dir, args.max_frames)
+        samples = released_samples(NuScenesTables(args.nuscenes, args.nuscenes_version), args.scene, config, args.can_bus_dir, args.max_frames)
     except (NuScenesFormatError, ValueError) as exc:
         print(f"resworld eval: {exc}", file=sys.stderr)
         return 2

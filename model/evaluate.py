@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 from model.metrics import MetricAccumulator, constant_velocity_offsets, cumulative, occupancy
+from resworld_runtime.offline import INPUT_KEYS
 
-INPUT_KEYS = ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran", "ego_to_global", "can_bus", "command")
 # the head's trajectory outputs, by their graph output names; each (B, modes, steps, 2) per-step offsets
 TRAJECTORY_KEYS = ("final_trajectory", "prior_trajectory")
 # batch of numpy inputs -> {"final_trajectory", "prior_trajectory"}; a bare array is the final trajectory alone

@@ -128,7 +128,3 @@ class ResWorld(nn.Module):
         bev, _, frame_to_current = self.encode_frames(images, intrinsics, cam_to_ego, post_rot, post_tran, ego_to_global)
         warp = frame_to_current if self.cfg.flags.temporal_mode == "warp" else None
         return self.head(bev, can_bus, command, warp)
-
-
-def count_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())

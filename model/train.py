@@ -33,8 +33,7 @@ from model.checkpoint import save_checkpoint
 from model.config import ResWorldConfig
 from model.loss import resworld_loss
 from model.network import ResWorld
-
-SAMPLE_KEYS = ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran", "ego_to_global", "can_bus", "command")
+from resworld_runtime.offline import INPUT_KEYS
 
 
 @dataclass(frozen=True)
@@ -59,8 +58,8 @@ class TrainConfig:
             split (0: all of them).
         threads: torch intra-op threads (0: torch's default).
         channels_last: keep the convolution weights (and so their activations) in
-            channels-last memory layout, in which oneDNN's CPU kernels make a
-            training step 1.1 to 1.2x faster here. The same arithmetic up to float rounding, but
+            channels-last memory layout, in which oneDNN's CPU kernels run a training
+            step faster (docs/training.md). The same arithmetic up to float rounding, but
             dropout draws its masks in memory order, so a run is tied to its layout
             (runs stored before the option existed used the default layout).
     """
@@ -133,7 +132,7 @@ def collate(samples: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
     """Stack per-sample numpy dicts into batch tensors."""
     out: dict[str, torch.Tensor] = {}
     optional = [k for k in ("depth", "next_images", "next_ego_to_global", "next_valid") if k in samples[0]]
-    for key in list(SAMPLE_KEYS) + ["gt_future", "gt_valid"] + optional:
+    for key in list(INPUT_KEYS) + ["gt_future", "gt_valid"] + optional:
         arr = np.stack([np.asarray(s[key]) for s in samples])
         if key in ("ego_to_global", "next_ego_to_global"):
             arr = arr.astype(np.float64)
@@ -164,7 +163,7 @@ def sample_order(n: int, steps: int, batch: int, seed: int) -> np.ndarray:
 
 def step_loss(model: ResWorld, batch: dict[str, torch.Tensor], use_depth: bool, history_grad: bool = False):
     cfg = model.cfg
-    inputs = {k: batch[k] for k in SAMPLE_KEYS}
+    inputs = {k: batch[k] for k in INPUT_KEYS}
     bev, depth, frame_to_current = model.encode_frames(
         inputs["images"], inputs["intrinsics"], inputs["cam_to_ego"], inputs["post_rot"], inputs["post_tran"],
         inputs["ego_to_global"], history_grad=history_grad,

@@ -49,6 +49,7 @@ def ego_xy_to_planning(xy: np.ndarray) -> np.ndarray:
 
 
 def planning_xy_to_ego(xy: np.ndarray) -> np.ndarray:
+    """Planning-frame (x right, y forward) points (..., 2) to ego-frame points."""
     return np.asarray(xy, dtype=np.float64) @ EGO_TO_PLANNING_2D
 
 
@@ -229,7 +230,8 @@ def check_rigid(t: np.ndarray, tol: float = 1e-3) -> str | None:
         return f"must be 4x4, got shape {tuple(t.shape)}"
     if not np.all(np.isfinite(t)):
         return "has non-finite values"
-    # max |difference| rather than np.allclose: the same test at a quarter of the cost (11 vs 43 us; runs per camera per frame)
+    # max |difference| rather than np.allclose: the same test without allclose's per-call
+    # overhead, which dominates on a 4x4 (this runs per camera per frame)
     if np.abs(t[3] - _LAST_ROW).max() > tol:
         return "last row must be [0, 0, 0, 1]"
     rot = t[:3, :3]

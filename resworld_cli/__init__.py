@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model.cli_train", "train on the synthetic world (optionally generating it first)"),
     "ablation": ("model.cli_ablation", "train and evaluate the paper's ablation variants side by side"),
     "eval": ("model.cli_eval", "open-loop L2 and collision rate of a checkpoint or exported model"),
+    "train-ego-mlp": ("model.cli_ego_mlp", "train the ego-status-only MLP baseline (no cameras) on synthetic scenes"),
     "export": ("export.cli", "export a model to ONNX stage graphs with a manifest"),
     "quantize": ("export.quantize", "write an int8 (static QDQ) copy of an export, calibrated on synthetic frames"),
     "synth": ("resworld_data.world.cli", "generate a synthetic driving dataset"),
@@ -28,7 +29,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "example-request": ("clients.example", "write a POST /v1/plan body for one synthetic frame"),
     "loadtest": ("clients.loadtest.cli", "perf_analyzer-style load test of a running service"),
     "replay-nuscenes": ("clients.replay.cli", "stream a nuScenes scene to the service and report L2"),
-    "bench": ("bench.cli", "run the benchmark suite and write docs/BENCHMARKS.md"),
+    "drive": ("resworld_drive.cli", "drive the served planner and its baselines closed loop; NAVSIM PDMS, Bench2Drive DS"),
+    "bench": ("bench.cli", "run the benchmark suite (docs/BENCHMARKS.md), or `bench soak` / `bench fleet` (docs/SOAK.md, docs/FLEET.md)"),
 }
 
 

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NoReturn
 
-from resworld_fleet.process import stop_process
+from resworld_fleet.process import die_with_parent, stop_process
 
 UPSTREAM = "resworld_replicas"
 _ADDRESS = re.compile(r"(?P<host>[A-Za-z0-9.-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
@@ -363,7 +363,10 @@ class Nginx:
         self.write()
         # stderr to a file: nothing reads a pipe while nginx runs, and a full pipe would block it
         self._stderr_file = open(self.config.error_log.with_name("stderr.log"), "wb")
-        self.process = subprocess.Popen(self._args(), stdout=subprocess.DEVNULL, stderr=self._stderr_file)
+        # TERM when the launcher dies: nginx's fast shutdown, which also stops its workers (a KILLed master would orphan them)
+        self.process = subprocess.Popen(
+            self._args(), stdout=subprocess.DEVNULL, stderr=self._stderr_file, preexec_fn=die_with_parent(signal.SIGTERM)
+        )
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
-from resworld_fleet.process import ServerProcess, free_port, stop_process
+from resworld_fleet.process import ServerProcess, die_with_parent, free_port, stop_process
 from resworld_fleet.router import MissingProgram, Nginx, RouterConfig, RouterError, find_program, worker_user
 
 STORE_SCHEMES = ("redis://", "rediss://", "unix://")
@@ -97,7 +97,7 @@ class RedisProcess:
             self.binary, "--port", str(self.port), "--bind", "127.0.0.1", "--daemonize", "no",
             "--save", "", "--appendonly", "no", "--dir", str(self.workdir), "--logfile", str(self._log_path),
         ]  # fmt: skip
-        self.process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        self.process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, preexec_fn=die_with_parent())
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
@@ -236,9 +236,12 @@ class Fleet:
             replica_id = f"replica-{i}"
             settings = {**base, "RESWORLD_REPLICA_ID": replica_id}
             self.replicas.append(Replica(replica_id, ServerProcess(c.model_dir, settings, ready_timeout_s=c.ready_timeout_s)))
-        # in parallel: each start loads and warms a model; ServerProcess.__enter__ blocks until /readyz
+        # launched from this thread, which outlives them (a child dies with the thread that started it),
+        # then waited for in parallel: each start loads and warms a model
+        for replica in self.replicas:
+            replica.server.start()
         pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(self.replicas), thread_name_prefix="fleet-start")
-        futures = {pool.submit(r.server.__enter__): r for r in self.replicas}
+        futures = {pool.submit(r.server.wait_ready): r for r in self.replicas}
         try:
             for future in concurrent.futures.as_completed(futures):
                 replica = futures[future]

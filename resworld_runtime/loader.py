@@ -59,8 +59,7 @@ class RuntimeOptions:
         allow_spinning: let idle intra-op threads spin-wait for work. Off by default:
             the three graphs run one after another, each with its own thread pool, and
             a pool that spins after its graph finished steals the cores from the next
-            graph (a tiny frame took 1.95x as long with spinning on a quiet 2-core machine,
-            51.06 against 26.20 ms: docs/BENCHMARKS.md section 5b).
+            graph (the measured cost: docs/BENCHMARKS.md section 5b).
         extra_session_config: further onnxruntime session config entries (they win
             over the fields above).
         provider_options: per provider its onnxruntime options (string values), e.g.

@@ -18,6 +18,9 @@ import numpy as np
 from resworld import geometry
 
 RunGraph = Callable[..., dict[str, np.ndarray]]  # run(graph_name, **feeds) -> outputs
+# the model inputs of one batch, by name: plan_offline's arguments and ResWorld.forward's;
+# every dataset sample carries these keys (frames [t, t-1, ...])
+INPUT_KEYS = ("images", "intrinsics", "cam_to_ego", "post_rot", "post_tran", "ego_to_global", "can_bus", "command")
 
 
 def frame_geometry(config: dict[str, Any], ego_to_global: np.ndarray, cam_to_ego: np.ndarray) -> dict[str, np.ndarray]:

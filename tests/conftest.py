@@ -98,17 +98,24 @@ class TinyExport:
 
 
 @pytest.fixture(scope="session")
-def export_tiny(tmp_path_factory):
+def export_tiny(tmp_path_factory, worker_id):  # worker_id: pytest-xdist's fixture, "master" without workers
     """``export_tiny(mode="warp", deform_op="gridsample") -> TinyExport``, made on first use, shared by every test.
 
-    The exports are read only: a test that changes files copies the directory first.
+    Under pytest-xdist the workers share one export per key: the first worker to ask
+    exports it under a file lock in the run's common temporary root, the others load
+    its manifest and rebuild the same seeded PyTorch model (cheap). The exports are
+    read only: a test that changes files copies the directory first.
     """
     import torch  # a dependency of the test environment: missing, the tests fail, not skip
+    from filelock import FileLock
 
     from export.exporter import export_model
     from model.config import get_config
     from model.network import ResWorld
+    from resworld_runtime.manifest import Manifest
 
+    # every worker's basetemp sits in one run directory; a lone run uses its own basetemp
+    root = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
     cache: dict[tuple[str, str], TinyExport] = {}
 
     def _export(mode: str = "warp", deform_op: str = "gridsample") -> TinyExport:
@@ -117,9 +124,14 @@ def export_tiny(tmp_path_factory):
             cfg = get_config("tiny").replace(flags__temporal_mode=mode)
             torch.manual_seed(0)
             model = ResWorld(cfg).eval()
-            out = tmp_path_factory.mktemp(f"tiny-{mode}-{deform_op}")
-            manifest = export_model(cfg, out, model=model, seed=0, deform_op=deform_op, log=None)
+            out = root / f"tiny-export-{mode}-{deform_op}"
+            with FileLock(str(out) + ".lock"):
+                if (out / "manifest.json").is_file():
+                    manifest = Manifest.load(out)
+                else:
+                    manifest = export_model(cfg, out, model=model, seed=0, deform_op=deform_op, log=None)
             cache[key] = TinyExport(mode, deform_op, out, cfg, model, manifest)
         return cache[key]
 
     return _export
+

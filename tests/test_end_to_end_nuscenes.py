@@ -75,7 +75,7 @@ def test_released_checkpoint_plans_through_the_service_as_offline(tmp_path):
 
     # 5. offline evaluation on the released pipeline's inputs, compared with the service's plans
     evaluated = tmp_path / "eval.json"
-    assert main(["eval", "--model", str(converted), "--nuscenes", str(fx.root), "--scene", SCENE_NAME,
+    assert main(["eval", "--checkpoint", str(converted), "--nuscenes", str(fx.root), "--scene", SCENE_NAME,
                  "--compare", str(replayed), "--json", str(evaluated)]) == 0  # fmt: skip
     result = json.loads(evaluated.read_text())
     assert result["max_abs_diff_to_reference_m"] <= 1e-4

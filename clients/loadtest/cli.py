@@ -33,11 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load = parser.add_argument_group("load")
     load.add_argument("--url", default=DEFAULT_URL, help="service base URL (default %(default)s)")
     load.add_argument("--concurrency", type=_ints, default=(1,), help="sessions per level, a sweep: 1,2,4,8 (default 1)")
-    load.add_argument("--frame-rate", type=float, default=None, help="per-session camera rate in Hz (e.g. 2, 12); default closed loop")
+    load.add_argument("--frame-rate-hz", type=float, default=None,
+                      help="per-session camera rate in Hz (e.g. 2, 12); default closed loop. The scenes are the world's "
+                      "keyframes at <= 2 Hz, else its 12 Hz frames (also in closed loop)")
     load.add_argument("--request-rate", type=_floats, default=None, help="request-rate levels, frames/s over all sessions (a sweep: 4,8)")
     load.add_argument("--open-loop", type=_floats, default=None, metavar="RATES",
                       help="open-loop levels, requests/s sent whatever the replies (perf_analyzer's request-rate mode); "
-                      "counts 200, 503 + Retry-After, timeouts past --timeout, other")
+                      "counts 200, 503 + Retry-After, timeouts past --timeout-s, other")
     load.add_argument("--arrival", choices=("poisson", "constant"), default="poisson", help="request-rate arrival process (default %(default)s)")
     load.add_argument("--sessions", type=int, default=None, help="request-rate session pool (default: max --concurrency)")
     load.add_argument("--max-backlog", type=int, default=None, help="request-rate: arrivals waiting beyond this are dropped (default 4 x sessions)")
@@ -46,14 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--image-format", choices=("jpeg", "png", "raw"), default="jpeg", help="how images travel (default %(default)s)")
     load.add_argument("--jpeg-quality", type=int, default=90, help="(default %(default)s)")
     load.add_argument("--all-modes", action="store_true", help="ask for all three command modes")
-    load.add_argument("--timeout", type=float, default=30.0, help="per-request timeout, s (default %(default)s)")
+    load.add_argument("--timeout-s", type=float, default=30.0, help="per-request timeout, s (default %(default)s)")
     load.add_argument("--retries", type=int, default=0, help="503 retries honouring Retry-After (0: record every 503)")
     load.add_argument("--api-key", default=None, help="bearer token (or RESWORLD_API_KEY)")
     load.add_argument("--allow-remote", action="store_true", help="allow a non-loopback target")
     load.add_argument("--seed", type=int, default=0, help="seed of the arrival process (default %(default)s)")
 
     scenes = parser.add_argument_group("scenes (pre-rendered, not measured)")
-    scenes.add_argument("--scene-rate", choices=("12hz", "keyframe"), default=None, help="world stream (default keyframe at <= 2 Hz, else 12hz)")
     scenes.add_argument("--scene-frames", type=int, default=36, help="frames per scene; sessions loop their scene (default %(default)s)")
     scenes.add_argument("--max-scenes", type=int, default=None, help="render at most this many scenes (sessions share them)")
     scenes.add_argument("--world-seed", type=int, default=0, help="scene i is seeded (world seed, i) (default %(default)s)")
@@ -65,15 +66,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     measure.add_argument("--stability", type=float, default=10.0,
                          help="stability threshold in percent, 0 < x < 100: max / min - 1 of the last windows (default %(default)s)")
     measure.add_argument("--soak", action="store_true",
-                         help="run each level for its whole share of --duration: no stability stop, a p50/p99 timeline, "
+                         help="run each level for its whole share of --max-duration-s: no stability stop, a p50/p99 timeline, "
                          "the server's RSS and its slope")
     measure.add_argument("--server-pid", type=int, default=None,
                          help="soak/open loop: read the server's RSS from /proc/PID/status (same machine)")
-    measure.add_argument("--rss-interval", type=float, default=5.0, help="RSS sampling period, s (default %(default)s)")
+    measure.add_argument("--rss-interval-s", type=float, default=5.0, help="RSS sampling period, s (default %(default)s)")
     measure.add_argument("--stable-windows", type=int, default=3, help="windows the stability rule looks at (default %(default)s)")
     measure.add_argument("--max-windows", type=int, default=10, help="windows per level at most (default %(default)s)")
     measure.add_argument("--max-requests", type=int, default=20_000, help="hard cap on requests over the whole run (default %(default)s)")
-    measure.add_argument("--duration", "--max-duration-s", dest="duration", type=float, default=600.0,
+    measure.add_argument("--max-duration-s", type=float, default=600.0,
                          help="hard cap on the run's time in s, warm-ups included; the levels still to run share what is "
                          "left equally (default %(default)s)")
 
@@ -99,12 +100,11 @@ def run(args: argparse.Namespace) -> int:
             open_loop_rates=args.open_loop or (),
             sessions=args.sessions,
             arrival=args.arrival,
-            frame_rate_hz=args.frame_rate,
+            frame_rate_hz=args.frame_rate_hz,
             transport=args.transport,
             encoding=args.encoding,
             image_format=args.image_format,
             jpeg_quality=args.jpeg_quality,
-            scene_rate=args.scene_rate,
             scene_frames=args.scene_frames,
             max_scenes=args.max_scenes,
             world_seed=args.world_seed,
@@ -115,9 +115,9 @@ def run(args: argparse.Namespace) -> int:
             stable_windows=args.stable_windows,
             max_windows=args.max_windows,
             max_requests=args.max_requests,
-            max_duration_s=args.duration,
+            max_duration_s=args.max_duration_s,
             max_backlog=args.max_backlog,
-            timeout_s=args.timeout,
+            timeout_s=args.timeout_s,
             retries=args.retries,
             api_key=args.api_key or os.environ.get("RESWORLD_API_KEY") or None,
             allow_remote=args.allow_remote,
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             soak=args.soak,
             server_pid=args.server_pid,
-            rss_interval_s=args.rss_interval,
+            rss_interval_s=args.rss_interval_s,
         )
     except ValueError as exc:
         print(f"resworld loadtest: {exc}", file=sys.stderr)

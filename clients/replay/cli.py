@@ -11,8 +11,8 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from clients.sdk.client import DEFAULT_URL
 
-    parser.add_argument("--dataroot", required=True, help="nuScenes root (holds <version>/, samples/, can_bus/)")
-    parser.add_argument("--version", default="v1.0-mini", help="table directory under the root (default %(default)s)")
+    parser.add_argument("--dataroot", required=True, help="nuScenes root (holds <nuscenes-version>/, samples/, can_bus/)")
+    parser.add_argument("--nuscenes-version", default="v1.0-mini", help="table directory under the root (default %(default)s)")
     parser.add_argument("--scene", default=None, help="scene name, e.g. scene-0061 (omit to list the scenes)")
     parser.add_argument("--url", default=DEFAULT_URL, help="service base URL (default %(default)s)")
     parser.add_argument("--can-bus-dir", default=None, help="CAN-bus expansion directory (default <dataroot>/can_bus)")
@@ -23,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "jpeg (q95) moves pixels by a few grey levels, docs/clients.md)")
     parser.add_argument("--max-frames", type=int, default=None, help="replay only the first N samples")
     parser.add_argument("--api-key", default=None, help="bearer token (or RESWORLD_API_KEY)")
-    parser.add_argument("--timeout", type=float, default=60.0, help="per-request timeout, s (default %(default)s)")
+    parser.add_argument("--timeout-s", type=float, default=60.0, help="per-request timeout, s (default %(default)s)")
     parser.add_argument("--keep-session", action="store_true", help="do not DELETE the session afterwards")
     parser.add_argument("--json", default=None, metavar="FILE", help="write per-frame plans, ground truth and L2 as JSON")
 
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from resworld_data.nuscenes import NuScenesFormatError, NuScenesTables
 
     try:
-        tables = NuScenesTables(args.dataroot, args.version)
+        tables = NuScenesTables(args.dataroot, args.nuscenes_version)
     except NuScenesFormatError as exc:
         print(f"resworld replay-nuscenes: {exc}", file=sys.stderr)
         return 2
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     key = args.api_key or os.environ.get("RESWORLD_API_KEY") or None
     try:
-        with ResWorldClient(args.url, api_key=key, timeout_s=args.timeout, encoding=args.encoding) as client:
+        with ResWorldClient(args.url, api_key=key, timeout_s=args.timeout_s, encoding=args.encoding) as client:
             result = replay(client, tables, args.scene, args.transport, args.can_bus_dir, args.image_format,
                             args.max_frames, keep_session=args.keep_session, on_frame=show)
     except (NuScenesFormatError, ValueError) as exc:

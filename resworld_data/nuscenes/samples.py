@@ -42,7 +42,7 @@ def released_samples(
     can_bus_dir: str | Path | None = None,
     max_frames: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Per sample: the model inputs (``model.evaluate.INPUT_KEYS``, frames [t, t-1, ...]) plus
+    """Per sample: the model inputs (``resworld_runtime.offline.INPUT_KEYS``, frames [t, t-1, ...]) plus
     ``gt_future`` (6, 2), ``gt_valid`` (6,), ``sample_token`` and ``command_rule``.
 
     ``config`` is the model's config dict (a manifest's ``config`` or ``ResWorldConfig.to_dict()``).

@@ -98,7 +98,8 @@ class Scene:
 
     def __init__(self, scene_id: str, config: WorldConfig, road_map: RoadMap, buildings: Boxes, parked: Boxes,
                  fleet: Fleet, fleet_colours: np.ndarray, log: TrafficLog, pedestrians: Pedestrians,
-                 ped_xy: np.ndarray, ped_heading: np.ndarray, sun: np.ndarray) -> None:
+                 ped_xy: np.ndarray, ped_heading: np.ndarray, sun: np.ndarray,
+                 lights: TrafficLights | None = None) -> None:
         self.scene_id = scene_id
         self.config = config
         self.road_map = road_map
@@ -110,6 +111,7 @@ class Scene:
         self.pedestrians = pedestrians
         self._ped_xy, self._ped_heading = ped_xy, ped_heading  # (T, P, 2), (T, P)
         self.sun = sun
+        self.lights = lights  # the signal plan the traffic ran with (None for a scene built without one)
         self.num_ticks = log.s.shape[0]
         n_moving = len(fleet.routes) - 1
         self.agent_class = np.concatenate([
@@ -159,7 +161,7 @@ class Scene:
         sun = default_sun(r_sun.uniform(0.0, 2 * np.pi), r_sun.uniform(0.6, 1.1))
         name = scene_id if scene_id is not None else "scene-" + "-".join(str(x) for x in entropy)
         return cls(name, config, road_map, buildings, parked, fleet, colours, log, pedestrians,
-                   ped_xy, ped_heading, sun)
+                   ped_xy, ped_heading, sun, lights)
 
     # ------------------------------------------------------------------ state
 

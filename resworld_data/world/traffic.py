@@ -135,16 +135,21 @@ def _idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, p: 
     return p.max_accel * (free - interaction)
 
 
-def simulate(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray, np.ndarray, np.ndarray],
-             s_init: np.ndarray, v_init: np.ndarray, warmup_ticks: int, scene_ticks: int) -> TrafficLog:
-    """Step the fleet for ``warmup_ticks + scene_ticks`` ticks; log the scene ticks.
+def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray, np.ndarray, np.ndarray],
+                  s: np.ndarray, v: np.ndarray, t: float,
+                  pose: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """IDM acceleration (N,) of every fleet vehicle at arc lengths ``s`` and speeds ``v`` (N,), time ``t``.
 
     Args:
         parked: (centre (P, 2), heading (P,), length (P,)) of static vehicles, obstacles only.
-        s_init, v_init: (N,) start arc length and speed.
+        t: seconds on the signal clock (warm-up included).
+        pose: where the vehicles stand as obstacles to each other, (N, 2) centres and
+            (N,) headings; ``fleet.pose(s)`` when None. A vehicle driven by something
+            other than this model (the closed-loop ego) is seen where it really is,
+            while its ``s`` (its progress along its route) still places it for the
+            signals and for junction yielding.
     """
     p = fleet.params
-    dt = 1.0 / TICK_RATE_HZ
     n = len(fleet.routes)
     park_xy, park_heading, park_len = parked
     lengths = np.concatenate([fleet.size[:, 0], park_len])
@@ -153,85 +158,98 @@ def simulate(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray, np.n
     not_self = ~np.eye(n, len(lengths), dtype=bool)[:, None, :]  # (N, 1, M)
     rows = np.arange(n)
 
+    pos, head = fleet.pose(s) if pose is None else pose  # (N, 2), (N,)
+    # next intersection event: the first whose exit the vehicle's rear has not passed
+    ev = np.sum(fleet.ev_exit + half_len[:, None] < s[:, None], axis=1)
+    ev_stop = fleet.ev_stop[rows, ev]
+    ev_node = fleet.ev_node[rows, ev]
+    ev_app = fleet.ev_approach[rows, ev]
+    ev_turn = fleet.ev_turn[rows, ev]
+    to_stop = ev_stop - s - half_len  # front bumper to stop line
+    inside = to_stop < 0.0
+
+    # --- vehicles on my path ahead (moving ones, then parked ones)
+    ahead_s = s[:, None] + offsets[None, :]  # (N, K)
+    ahead_xy, ahead_head = fleet.pose(ahead_s)  # (N, K, 2), (N, K)
+    all_xy = np.concatenate([pos, park_xy])  # (M, 2)
+    all_head = np.concatenate([head, park_heading])
+    all_v = np.concatenate([v, np.zeros(len(park_len))])
+    all_inside = np.concatenate([inside, np.zeros(len(park_len), dtype=bool)])
+    dx = all_xy[None, None, :, 0] - ahead_xy[:, :, None, 0]  # (N, K, M)
+    dy = all_xy[None, None, :, 1] - ahead_xy[:, :, None, 1]
+    near = (dx * dx + dy * dy < p.path_radius_m ** 2) & not_self
+    ni, ki, mi = np.nonzero(near)
+    hk = ahead_head[ni, ki]
+    along = dx[ni, ki, mi] * np.cos(hk) + dy[ni, ki, mi] * np.sin(hk)
+    dpsi = np.abs(wrap_angle(all_head[mi] - hk))
+    same_way = dpsi < 1.0
+    # crossing vehicles count only while they are inside an intersection, and only
+    # for vehicles that have not entered one: whoever is inside has the right of way
+    crossing = ~same_way & all_inside[mi] & ~inside[ni] & (offsets[ki] < 25.0)
+    ok = same_way | crossing
+    ni, mi = ni[ok], mi[ok]
+    pair_gap = offsets[ki[ok]] + along[ok] - 0.5 * (fleet.size[ni, 0] + lengths[mi])
+    gap = np.full(n, np.inf)
+    np.minimum.at(gap, ni, pair_gap)
+    v_lead = np.zeros(n)  # leader speed along my path; crossing traffic counts as standing
+    best = pair_gap == gap[ni]
+    lead_dpsi = dpsi[ok][best]
+    v_lead[ni[best]] = np.where(lead_dpsi < 1.0, all_v[mi[best]] * np.cos(lead_dpsi), 0.0)
+
+    # --- desired speed, lowered ahead of curves
+    vc_now = fleet.gather(fleet.curve_speed, s)
+    vc_ahead = fleet.gather(fleet.curve_speed, ahead_s)
+    v_allow = np.sqrt(vc_ahead ** 2 + 2.0 * p.comfort_decel * offsets[None, :]).min(axis=1)
+    v0 = np.minimum(fleet.desired_speed, np.minimum(vc_now, v_allow))
+
+    acc = _idm(v, v0, gap, v_lead, p)
+
+    # --- virtual stops: red light, left-turn yield, end of route
+    axis = ev_app // 2
+    red = ~lights.is_green(ev_node, axis, t) & (ev_turn >= 0)
+    can_stop = v * v <= 2.0 * p.stop_decel * np.maximum(to_stop, 0.0) + 1.0
+    stop_red = red & ~inside & can_stop
+    opposing = ((ev_node[None, :] == ev_node[:, None]) & (ev_app[None, :] == (ev_app[:, None] ^ 1))
+                & (ev_turn[None, :] != TURN_LEFT) & (ev_turn[None, :] >= 0))
+    # an oncoming vehicle matters when it is inside, or moving and close in time
+    oncoming_near = inside[None, :] | ((v[None, :] > 1.0) & (to_stop[None, :] < 5.0 * v[None, :] + 5.0))
+    must_yield = ((ev_turn == TURN_LEFT) & ~inside & (to_stop < 40.0)
+                  & np.any(opposing & oncoming_near, axis=1))
+    stop_gap = np.where(stop_red | must_yield, to_stop + p.min_gap_m - 0.5, np.inf)
+    # the end of a route is an obstacle only once it is within sight, like any other:
+    # a far end would brake everyone a little and tie the world to the scene's length
+    to_end = fleet.route_length - s - half_len
+    end_gap = np.where(to_end <= p.lookahead_m, to_end + p.min_gap_m, np.inf)
+    for g in (stop_gap, end_gap):
+        acc = np.minimum(acc, _idm(v, v0, g, np.zeros(n), p))
+    return np.clip(acc, -p.max_decel, p.max_accel)
+
+
+def ballistic(s: np.ndarray, v: np.ndarray, acc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length and speed after ``dt`` at constant ``acc``, stopping rather than reversing."""
+    v_new = v + acc * dt
+    stopping = v_new < 0.0
+    ds = np.where(stopping, -0.5 * v * v / np.minimum(acc, -1e-9), v * dt + 0.5 * acc * dt * dt)
+    return s + np.maximum(ds, 0.0), np.maximum(v_new, 0.0)
+
+
+def simulate(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray, np.ndarray, np.ndarray],
+             s_init: np.ndarray, v_init: np.ndarray, warmup_ticks: int, scene_ticks: int) -> TrafficLog:
+    """Step the fleet for ``warmup_ticks + scene_ticks`` ticks; log the scene ticks.
+
+    Args:
+        parked: (centre (P, 2), heading (P,), length (P,)) of static vehicles, obstacles only.
+        s_init, v_init: (N,) start arc length and speed.
+    """
+    dt = 1.0 / TICK_RATE_HZ
     s = np.asarray(s_init, dtype=np.float64).copy()
     v = np.asarray(v_init, dtype=np.float64).copy()
     log_s, log_v, log_a = [], [], []
     for tick in range(warmup_ticks + scene_ticks):
-        t = tick * dt
-        pos, head = fleet.pose(s)  # (N, 2), (N,)
-        # next intersection event: the first whose exit the vehicle's rear has not passed
-        ev = np.sum(fleet.ev_exit + half_len[:, None] < s[:, None], axis=1)
-        ev_stop = fleet.ev_stop[rows, ev]
-        ev_node = fleet.ev_node[rows, ev]
-        ev_app = fleet.ev_approach[rows, ev]
-        ev_turn = fleet.ev_turn[rows, ev]
-        to_stop = ev_stop - s - half_len  # front bumper to stop line
-        inside = to_stop < 0.0
-
-        # --- vehicles on my path ahead (moving ones, then parked ones)
-        ahead_s = s[:, None] + offsets[None, :]  # (N, K)
-        ahead_xy, ahead_head = fleet.pose(ahead_s)  # (N, K, 2), (N, K)
-        all_xy = np.concatenate([pos, park_xy])  # (M, 2)
-        all_head = np.concatenate([head, park_heading])
-        all_v = np.concatenate([v, np.zeros(len(park_len))])
-        all_inside = np.concatenate([inside, np.zeros(len(park_len), dtype=bool)])
-        dx = all_xy[None, None, :, 0] - ahead_xy[:, :, None, 0]  # (N, K, M)
-        dy = all_xy[None, None, :, 1] - ahead_xy[:, :, None, 1]
-        near = (dx * dx + dy * dy < p.path_radius_m ** 2) & not_self
-        ni, ki, mi = np.nonzero(near)
-        hk = ahead_head[ni, ki]
-        along = dx[ni, ki, mi] * np.cos(hk) + dy[ni, ki, mi] * np.sin(hk)
-        dpsi = np.abs(wrap_angle(all_head[mi] - hk))
-        same_way = dpsi < 1.0
-        # crossing vehicles count only while they are inside an intersection, and only
-        # for vehicles that have not entered one: whoever is inside has the right of way
-        crossing = ~same_way & all_inside[mi] & ~inside[ni] & (offsets[ki] < 25.0)
-        ok = same_way | crossing
-        ni, mi = ni[ok], mi[ok]
-        pair_gap = offsets[ki[ok]] + along[ok] - 0.5 * (fleet.size[ni, 0] + lengths[mi])
-        gap = np.full(n, np.inf)
-        np.minimum.at(gap, ni, pair_gap)
-        v_lead = np.zeros(n)  # leader speed along my path; crossing traffic counts as standing
-        best = pair_gap == gap[ni]
-        lead_dpsi = dpsi[ok][best]
-        v_lead[ni[best]] = np.where(lead_dpsi < 1.0, all_v[mi[best]] * np.cos(lead_dpsi), 0.0)
-
-        # --- desired speed, lowered ahead of curves
-        vc_now = fleet.gather(fleet.curve_speed, s)
-        vc_ahead = fleet.gather(fleet.curve_speed, ahead_s)
-        v_allow = np.sqrt(vc_ahead ** 2 + 2.0 * p.comfort_decel * offsets[None, :]).min(axis=1)
-        v0 = np.minimum(fleet.desired_speed, np.minimum(vc_now, v_allow))
-
-        acc = _idm(v, v0, gap, v_lead, p)
-
-        # --- virtual stops: red light, left-turn yield, end of route
-        axis = ev_app // 2
-        red = ~lights.is_green(ev_node, axis, t) & (ev_turn >= 0)
-        can_stop = v * v <= 2.0 * p.stop_decel * np.maximum(to_stop, 0.0) + 1.0
-        stop_red = red & ~inside & can_stop
-        opposing = ((ev_node[None, :] == ev_node[:, None]) & (ev_app[None, :] == (ev_app[:, None] ^ 1))
-                    & (ev_turn[None, :] != TURN_LEFT) & (ev_turn[None, :] >= 0))
-        # an oncoming vehicle matters when it is inside, or moving and close in time
-        oncoming_near = inside[None, :] | ((v[None, :] > 1.0) & (to_stop[None, :] < 5.0 * v[None, :] + 5.0))
-        must_yield = ((ev_turn == TURN_LEFT) & ~inside & (to_stop < 40.0)
-                      & np.any(opposing & oncoming_near, axis=1))
-        stop_gap = np.where(stop_red | must_yield, to_stop + p.min_gap_m - 0.5, np.inf)
-        # the end of a route is an obstacle only once it is within sight, like any other:
-        # a far end would brake everyone a little and tie the world to the scene's length
-        to_end = fleet.route_length - s - half_len
-        end_gap = np.where(to_end <= p.lookahead_m, to_end + p.min_gap_m, np.inf)
-        for g in (stop_gap, end_gap):
-            acc = np.minimum(acc, _idm(v, v0, g, np.zeros(n), p))
-        acc = np.clip(acc, -p.max_decel, p.max_accel)
-
+        acc = accelerations(fleet, lights, parked, s, v, tick * dt)
         if tick >= warmup_ticks:
             log_s.append(s.copy())
             log_v.append(v.copy())
             log_a.append(acc.copy())
-        # ballistic update that never reverses
-        v_new = v + acc * dt
-        stopping = v_new < 0.0
-        ds = np.where(stopping, -0.5 * v * v / np.minimum(acc, -1e-9), v * dt + 0.5 * acc * dt * dt)
-        s = s + np.maximum(ds, 0.0)
-        v = np.maximum(v_new, 0.0)
+        s, v = ballistic(s, v, acc, dt)
     return TrafficLog(np.array(log_s), np.array(log_v), np.array(log_a))

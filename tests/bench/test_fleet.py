@@ -38,8 +38,27 @@ def test_report_verdicts_use_the_spread():
         "replicas": [{"replicas": 1, "round": 0, "throughput_fps": 20.0, "p50_ms": 50, "p99_ms": 80, "errors": {}},
                      {"replicas": 2, "round": 0, "throughput_fps": 19.0, "p50_ms": 52, "p99_ms": 90, "errors": {"503": 2}}],
     }  # fmt: skip
-    text = markdown(doc, "python -m bench.fleet")
+    text = markdown(doc, "resworld bench fleet")
     assert "2.5 % (pass)" in text  # 0.6 ms at the 75th percentile is 3 % of 20 ms
     assert "4.8 % (within noise)" in text  # 1.15 ms is 5.75 %: the margin is inside the spread
     assert "scale only" in text and "0.95x throughput" in text
     assert "| 2 | 0 | 19.0 | 52 | 90 | 2 |" in text
+
+
+def test_the_fleet_and_soak_runs_are_bench_subcommands():
+    """``resworld bench fleet`` / ``resworld bench soak`` parse to their run, and quote a command that reproduces it."""
+    import argparse
+
+    from bench import cli, fleet, soak
+
+    parser = argparse.ArgumentParser(prog="resworld bench")
+    cli.add_arguments(parser)
+    args = parser.parse_args(["fleet", "--rounds", "2", "--load-s", "1.5"])
+    assert args.run == "fleet" and (args.rounds, args.load_s) == (2, 1.5)
+    again = parser.parse_args(fleet.command_line(args).split()[2:])
+    assert vars(again) == vars(args)
+    args = parser.parse_args(["soak", "--soak-s", "20", "--json", "/tmp/s.json"])
+    assert args.run == "soak" and (args.soak_s, args.json) == (20.0, "/tmp/s.json")
+    assert fleet.command_line(parser.parse_args(["fleet"])).startswith("resworld bench fleet --model-dir artifacts/tiny")
+    assert parser.parse_args(soak.command_line(args).split()[2:]) == args
+    assert parser.parse_args(["--smoke", "--json", "b.json"]).run is None  # the suite, as before

@@ -309,7 +309,16 @@ def test_fixed_rate_over_websocket_msgpack(server, scenes):
     cfg = _short(server, concurrency=(2,), frame_rate_hz=4.0, transport="ws", encoding="msgpack", image_format="png", scene_rate="12hz")
     (level,) = run(cfg, progress=None, scenes=scenes).levels
     _assert_sane(level)
-    assert level.summary.schedule_delay_ms is not None and level.summary.dropped >= 0
+    s = level.summary
+    assert s.schedule_delay_ms is not None
+    period_ms = 1000.0 / cfg.frame_rate_hz
+    # a camera drops a slot only once a reply lands a whole period after the next slot's due
+    # time, i.e. two periods after its own: replies back sooner than that leave nothing dropped
+    if s.latency_ms["max"] + s.schedule_delay_ms["max"] < 2 * period_ms - 1.0:
+        assert s.dropped == 0
+    # a camera never sends faster than its rate: per session at most one frame per slot of
+    # the measured time, plus the one in flight at each edge (an unpaced loop would far exceed it)
+    assert s.ok <= level.sessions * (cfg.frame_rate_hz * s.duration_s + 2)
 
 
 def test_request_rate_constant_arrivals(server, scenes):

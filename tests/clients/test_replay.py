@@ -154,7 +154,7 @@ def test_cli_replays_the_fixture_and_prints_l2(server, fixture, tmp_path, capsys
     from resworld_cli import main
 
     out = tmp_path / "replay.json"
-    rc = main(["replay-nuscenes", "--dataroot", str(fixture.root), "--version", fixture.version, "--scene", SCENE_NAME,
+    rc = main(["replay-nuscenes", "--dataroot", str(fixture.root), "--nuscenes-version", fixture.version, "--scene", SCENE_NAME,
                "--url", server.url, "--api-key", API_KEY, "--json", str(out)])
     text = capsys.readouterr().out
     assert rc == 0

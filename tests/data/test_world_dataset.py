@@ -92,7 +92,7 @@ def test_samples_stand_in_for_missing_history(dataset_dir: Path) -> None:
 def test_12hz_jpeg_dataset_through_the_cli(tmp_path: Path) -> None:
     out = tmp_path / "fast"
     rc = cli.main(["synth", "--scenes", "1", "--seed", "5", "--out", str(out), "--frames-per-scene", "8",
-                   "--height", "16", "--width", "44", "--image-format", "jpeg", "--rate", "12hz", "--quiet"])
+                   "--height", "16", "--width", "44", "--image-format", "jpeg", "--frame-rate-hz", "12", "--quiet"])
     assert rc == 0
     index = json.loads((out / "index.json").read_text())
     assert index["rate"] == "12hz" and index["frame_interval_s"] == pytest.approx(1 / 12)

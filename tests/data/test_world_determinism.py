@@ -27,7 +27,8 @@ AGENT_ARRAYS = ("agent_boxes", "agent_valid", "agent_boxes_now", "agent_class", 
 
 
 def _synth(out: Path, rate: str, frames: int) -> Path:
-    argv = ["synth", "--scenes", "1", "--seed", str(SEED), "--out", str(out), "--rate", rate,
+    rate_hz = {"keyframe": "2", "12hz": "12"}[rate]
+    argv = ["synth", "--scenes", "1", "--seed", str(SEED), "--out", str(out), "--frame-rate-hz", rate_hz,
             "--frames-per-scene", str(frames), "--height", str(HEIGHT), "--width", str(WIDTH), "--quiet"]
     assert cli.main(argv) == 0
     return out

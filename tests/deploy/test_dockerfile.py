@@ -6,9 +6,17 @@ runtime stage copies, and the imports of every Python file among them.
 
 from __future__ import annotations
 
+import argparse
 import ast
+import http.server
+import json
 import shlex
+import subprocess
+import sys
+import threading
 from pathlib import Path
+
+from resworld_fleet.process import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 FIRST_PARTY = ("resworld", "resworld_data", "resworld_runtime", "model", "export", "service", "resworld_fleet", "clients", "resworld_cli", "bench")
@@ -114,5 +122,56 @@ def test_runtime_stage_serves_the_exported_model_as_a_non_root_user():
     text = "\n".join(runtime)
     assert any(line.startswith("COPY --from=export") and " /model" in line for line in runtime)
     assert "USER resworld" in text and "'.[serve]'" in text
-    cmd = next(line for line in runtime if line.startswith("CMD"))
-    assert '"serve"' in cmd and '"/model"' in cmd
+    assert _env(runtime)["RESWORLD_MODEL_DIR"] == "/model"
+
+
+def _env(stage: list[str]) -> dict[str, str]:
+    """The variables a stage's ``ENV KEY=VALUE ...`` lines set."""
+    env = {}
+    for line in stage:
+        words = shlex.split(line)
+        if words[0].upper() == "ENV":
+            env |= dict(w.split("=", 1) for w in words[1:])
+    return env
+
+
+def test_cmd_leaves_the_settings_to_env(monkeypatch):
+    """CMD passes no flag, so ``ENV`` and ``docker run -e`` decide what the service serves and binds."""
+    from service import cli as serve_cli
+
+    runtime = _stages()["runtime"]
+    cmd = json.loads(next(line for line in runtime if line.startswith("CMD"))[len("CMD"):])
+    assert cmd[:2] == ["resworld", "serve"]
+    parser = argparse.ArgumentParser()
+    serve_cli.add_arguments(parser)
+    env = _env(runtime) | {"RESWORLD_PORT": "9123"}  # what `docker run -e RESWORLD_PORT=9123` adds
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    settings = serve_cli.settings_from_args(parser.parse_args(cmd[2:]))
+    assert (str(settings.model_dir), settings.host, settings.port) == ("/model", "0.0.0.0", 9123)
+
+
+class _Ready(http.server.BaseHTTPRequestHandler):
+    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        self.send_response(200 if self.path == "/readyz" else 404)
+        self.end_headers()
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+def test_healthcheck_asks_the_port_resworld_port_names():
+    line = next(line for line in _stages()["runtime"] if line.startswith("HEALTHCHECK"))
+    words = shlex.split(line[line.index(" CMD ") + len(" CMD "):])
+    assert words[:2] == ["python", "-c"], words
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Ready)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        port = server.server_address[1]
+        check = [sys.executable, "-c", words[2]]
+        assert subprocess.run(check, env={"RESWORLD_PORT": str(port)}, capture_output=True, timeout=30).returncode == 0
+        nobody = str(free_port())
+        assert subprocess.run(check, env={"RESWORLD_PORT": nobody}, capture_output=True, timeout=30).returncode != 0
+    finally:
+        server.shutdown()
+        server.server_close()

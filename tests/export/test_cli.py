@@ -27,9 +27,12 @@ def checkpoint(tmp_path_factory):
 
 
 def test_checkpoint_to_opset_17_decomposed_project(checkpoint, tmp_path, capsys):
-    """The Gather-only, pre-18 path (TorchScript exporter), a temporal-mode override and B_future."""
+    """The Gather-only, pre-18 path (TorchScript exporter), a temporal-mode override and B_future.
+
+    No ``--config``: the checkpoint carries its own.
+    """
     out = tmp_path / "model"
-    argv = ["export", "--config", "tiny", "--checkpoint", str(checkpoint), "--out", str(out), "--opset", "17",
+    argv = ["export", "--checkpoint", str(checkpoint), "--out", str(out), "--opset", "17",
             "--deform-op", "decomposed", "--temporal-mode", "project", "--with-bev-future"]  # fmt: skip
     assert main(argv) == 0
     captured = capsys.readouterr()
@@ -67,6 +70,12 @@ def test_checkpoint_to_opset_17_decomposed_project(checkpoint, tmp_path, capsys)
 def test_bad_arguments_exit_2(tmp_path, capsys, extra, message):
     assert main(["export", "--config", "tiny", "--out", str(tmp_path / "m"), *extra]) == 2
     assert message in capsys.readouterr().err
+    assert not (tmp_path / "m" / MANIFEST_NAME).exists()
+
+
+def test_random_init_needs_a_config(tmp_path, capsys):
+    assert main(["export", "--random-init", "--out", str(tmp_path / "m")]) == 2
+    assert "--config: required with --random-init" in capsys.readouterr().err
     assert not (tmp_path / "m" / MANIFEST_NAME).exists()
 
 

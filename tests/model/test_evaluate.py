@@ -3,6 +3,7 @@ prior trajectory as its own row; training runs from the command line (future sup
 
 from __future__ import annotations
 
+import inspect
 import json
 import shutil
 import subprocess
@@ -14,7 +15,9 @@ import pytest
 from resworld_data.world import RenderConfig, SynthDataset, write_dataset
 from model.checkpoint import save_checkpoint
 from resworld_data.samples import SampleTable
-from model.evaluate import INPUT_KEYS, evaluate, load_planner, markdown_table, refinement_gain, refinement_interval
+from model.evaluate import evaluate, load_planner, markdown_table, refinement_gain, refinement_interval
+from model.network import ResWorld
+from resworld_runtime.offline import INPUT_KEYS, plan_offline
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,7 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
     root, _ = small_world
     out = tmp_path / "eval.json"
     subprocess.run(
-        [sys.executable, "-m", "resworld_cli", "eval", "--model", str(root / "onnx"), "--data", str(root / "data"),
+        [sys.executable, "-m", "resworld_cli", "eval", "--model-dir", str(root / "onnx"), "--data", str(root / "data"),
          "--split", "all", "--json", str(out)],
         check=True, capture_output=True, text=True,
     )  # fmt: skip
@@ -91,6 +94,12 @@ def test_ablation_cli_trains_each_variant_per_seed_and_tabulates_mean_and_spread
     assert "step 1/1 (" not in again.stdout and "resuming" in again.stdout
     rows_again = json.loads((tmp_path / "ablation.json").read_text())["rows"]
     assert [{**r, "train_min": 0} for r in rows_again] == [{**r, "train_min": 0} for r in result["rows"]]
+
+
+def test_input_keys_are_the_arguments_of_both_planners():
+    # the one list of input names drives both paths: it must be their parameters, in order
+    assert tuple(inspect.signature(ResWorld.forward).parameters)[1:] == INPUT_KEYS
+    assert tuple(inspect.signature(plan_offline).parameters)[2:] == INPUT_KEYS
 
 
 def test_prior_row_is_computed_from_the_prior_trajectory(small_world):

@@ -16,7 +16,7 @@ from websockets.sync.client import connect
 
 from resworld_fleet import supervisor as fleet_module
 from resworld_fleet.supervisor import FleetConfig
-from resworld_fleet.process import ROOT, free_port
+from resworld_fleet.process import ROOT, die_with_parent, free_port
 from resworld_fleet.router import MissingProgram, find_program
 from tests.service.conftest import drive, frame_json
 
@@ -71,7 +71,9 @@ def test_fleet_runs_routes_survives_a_replica_and_stops_every_child(tmp_path, pr
     env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="1", RESWORLD_DECODE_THREADS="1")
     cmd = [sys.executable, "-m", "resworld_cli", "fleet", "--model-dir", str(warp_model.model_dir),
            "--replicas", "2", "--port", str(port), "--state-file", str(state_file)]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # TERM if this test is killed: the fleet then stops its children as on any SIGTERM
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=die_with_parent(signal.SIGTERM))
     try:
         state = _wait_for(lambda: _read_state(state_file), "state file", proc)
         router = state["router"]["url"]
@@ -102,7 +104,10 @@ def test_fleet_runs_routes_survives_a_replica_and_stops_every_child(tmp_path, pr
         state = _wait_for(lambda: (s := _read_state(state_file)) and len(s["replicas"]) == 1 and s, "state without the dead replica", proc)
         assert [r["id"] for r in state["replicas"]] == ["replica-1"]
         assert httpx.get(router + "/readyz", timeout=5).status_code == 200
-        assert httpx.get(router + "/v1/sessions/fleet-ws", timeout=5).status_code in (200, 404)
+        # the session committed before the death is still found, whichever replica held it (the store has it)
+        session = httpx.get(router + "/v1/sessions/fleet-ws", timeout=30)
+        assert session.status_code == 200, session.text
+        assert session.json()["frames_seen"] == len(frames), session.json()
 
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)

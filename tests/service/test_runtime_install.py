@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import tomllib
 import urllib.request
 from pathlib import Path
 
-from resworld_fleet.process import free_port
+from resworld_fleet.process import die_with_parent, free_port
 from tests.service.conftest import ROOT
 
 
@@ -19,7 +20,8 @@ def test_serve_extra_and_runtime_image_have_no_torch():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     serve = project["optional-dependencies"]["serve"]
     assert not [d for d in serve + project["dependencies"] if re.match(r"(torch|onnx\b|onnxscript)", d)], serve
-    runtime = (ROOT / "Dockerfile").read_text().split("AS runtime", 1)[1]
+    stage = (ROOT / "Dockerfile").read_text().split("AS runtime", 1)[1]
+    runtime = "\n".join(line for line in stage.splitlines() if not line.lstrip().startswith("#"))  # instructions, not comments
     assert "'.[serve]'" in runtime and "torch" not in runtime.split("find_spec")[0]
     assert "USER resworld" in runtime and "HEALTHCHECK" in runtime and "COPY --from=export" in runtime
 
@@ -32,9 +34,11 @@ def test_fresh_serve_venv_starts_and_answers(tmp_path, warp_model):
     probe = subprocess.run([str(py), "-c", "import torch"], capture_output=True, cwd=tmp_path)
     assert probe.returncode != 0, "the serve extra must not install torch"
     port = free_port()
+    # configured as the image configures it: RESWORLD_* variables, no flags
+    env = dict(os.environ, RESWORLD_MODEL_DIR=str(warp_model.model_dir), RESWORLD_PORT=str(port))
     proc = subprocess.Popen(
-        [str(venv / "bin" / "resworld"), "serve", "--model-dir", str(warp_model.model_dir), "--port", str(port)],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        [str(venv / "bin" / "resworld"), "serve"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        preexec_fn=die_with_parent(),
     )  # fmt: skip
     try:
         deadline = time.time() + 120

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 
@@ -42,6 +43,48 @@ def test_serve_refuses_a_bad_model_dir(tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=60, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
     )
     assert out.returncode == 2 and "manifest.json" in out.stderr
+
+
+def _serve_args(*argv: str) -> argparse.Namespace:
+    from service import cli as serve_cli
+
+    parser = argparse.ArgumentParser()
+    serve_cli.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_serve_takes_its_settings_from_the_environment(monkeypatch, tmp_path):
+    from service.cli import settings_from_args
+
+    monkeypatch.setenv("RESWORLD_MODEL_DIR", str(tmp_path))
+    monkeypatch.setenv("RESWORLD_PORT", "9001")
+    monkeypatch.setenv("RESWORLD_HOST", "0.0.0.0")
+    monkeypatch.setenv("RESWORLD_MAX_BATCH_SIZE", "2")
+    s = settings_from_args(_serve_args())
+    assert (s.model_dir, s.port, s.host, s.max_batch_size) == (tmp_path, 9001, "0.0.0.0", 2)
+    other = tmp_path / "other"
+    s = settings_from_args(_serve_args("--model-dir", str(other), "--port", "9002"))  # flags override
+    assert (s.model_dir, s.port, s.host) == (other, 9002, "0.0.0.0")
+
+
+def test_serve_without_a_model_names_both_ways_to_give_one(monkeypatch):
+    from service.cli import SettingsError, settings_from_args
+
+    monkeypatch.delenv("RESWORLD_MODEL_DIR", raising=False)
+    with pytest.raises(SettingsError, match="--model-dir.*RESWORLD_MODEL_DIR"):
+        settings_from_args(_serve_args())
+    monkeypatch.setenv("RESWORLD_PORT", "port")
+    with pytest.raises(SettingsError, match="port"):
+        settings_from_args(_serve_args("--model-dir", "m"))
+
+
+def test_serve_reads_resworld_model_dir(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "resworld_cli", "serve"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "RESWORLD_MODEL_DIR": str(tmp_path)},
+    )
+    # the directory from the environment was opened (it holds no model), not refused for a missing flag
+    assert out.returncode == 2 and "manifest.json" in out.stderr and str(tmp_path) in out.stderr, out.stderr
 
 
 def test_service_runtime_does_not_import_torch():
