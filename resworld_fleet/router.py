@@ -110,6 +110,19 @@ class RouterConfig:
         worker_processes: nginx worker processes.
         worker_connections: connections per worker (clients and replicas together).
         keepalive: idle connections to the replicas each worker keeps open.
+        header_timeout_s: a client's request head must arrive within this (``client_header_timeout``:
+            closed without a reply); the service's ``header_timeout_s``.
+        body_timeout_s: longest pause between two reads of a request body (``client_body_timeout``:
+            closed without a reply); nginx has no whole-body deadline, the replica's ``body_timeout_s`` is one.
+        keepalive_timeout_s: idle time of a client connection between requests.
+        max_header_bytes: a request head over this gets 431 with the service's envelope
+            (``large_client_header_buffers 2 max_header_bytes/2``: one header line at most half of it).
+        max_connections_per_client: connections with a request in progress per client address
+            (``limit_conn`` on ``$binary_remote_addr``); beyond: 503 with the envelope.
+        max_connections: connections with a request in progress, all clients; beyond: 503.
+        replica_max_connections: connections nginx opens to one replica (``max_conns``); keep it at or
+            under the replicas' ``max_connections_per_client``, as they see every router connection
+            coming from the router's one address. None leaves it out.
         user: user and group the workers run as (``worker_user()``); None leaves it out.
     """
 
@@ -128,6 +141,13 @@ class RouterConfig:
     worker_processes: int = 1
     worker_connections: int = 1024
     keepalive: int = 32
+    header_timeout_s: float = 5.0
+    body_timeout_s: float = 10.0
+    keepalive_timeout_s: float = 5.0
+    max_header_bytes: int = 16 * 1024
+    max_connections_per_client: int = 128
+    max_connections: int = 2048
+    replica_max_connections: int | None = 128
     user: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
@@ -141,12 +161,19 @@ class RouterConfig:
             raise ValueError(f"replicas: duplicate addresses in {list(self.replicas)}")
         if not 0 < self.port < 65536:
             raise ValueError(f"port: {self.port} is not a TCP port")
-        for name in ("max_body_bytes", "max_fails", "worker_processes", "worker_connections", "keepalive"):
+        for name in ("max_body_bytes", "max_fails", "worker_processes", "worker_connections", "keepalive",
+                     "max_connections_per_client", "max_connections"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("connect_timeout_s", "read_timeout_s", "stream_timeout_s", "retry_timeout_s", "fail_timeout_s"):
+        for name in ("connect_timeout_s", "read_timeout_s", "stream_timeout_s", "retry_timeout_s", "fail_timeout_s",
+                     "header_timeout_s", "body_timeout_s", "keepalive_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.max_header_bytes < 2048:
+            raise ValueError(f"max_header_bytes must be >= 2048, got {self.max_header_bytes}")
+        if self.replica_max_connections is not None and self.replica_max_connections <= self.keepalive:
+            # idle pooled connections count against max_conns too: a pool this large would starve new requests
+            raise ValueError("replica_max_connections must be > keepalive")
         if not Path(self.prefix).is_absolute():
             raise ValueError(f"prefix must be an absolute path, got {self.prefix}")
 
@@ -187,13 +214,22 @@ def _too_large_body(max_body_bytes: int) -> str:
     return json.dumps(envelope)
 
 
+def _envelope(code: str, message: str) -> str:
+    return json.dumps({"error": {"code": code, "message": message, "field": None}})
+
+
 def nginx_conf(config: RouterConfig) -> str:
     """The ``nginx.conf`` text of a router in front of ``config.replicas`` (see the module docstring)."""
     prefix = Path(config.prefix)
     temp = prefix / "temp"
+    max_conns = f" max_conns={config.replica_max_connections}" if config.replica_max_connections is not None else ""
     servers = "\n".join(
-        f"        server {address} max_fails={config.max_fails} fail_timeout={max(1, math.ceil(config.fail_timeout_s))}s;" for address in config.replicas
+        f"        server {address} max_fails={config.max_fails} fail_timeout={max(1, math.ceil(config.fail_timeout_s))}s{max_conns};"
+        for address in config.replicas
     )
+    header_too_large = _envelope("header_too_large", f"the request head exceeds {config.max_header_bytes} bytes")
+    bad_request = _envelope("bad_request", "the request is not valid HTTP/1.1 (Content-Length with Transfer-Encoding included)")
+    too_many = _envelope("too_many_connections", "the router holds its limit of connections; retry later")
     user = f"user {config.user[0]} {config.user[1]};\n" if config.user else ""
     listen = f"[{config.host}]:{config.port}" if ":" in config.host else f"{config.host}:{config.port}"
     ring = hashlib.sha256("\n".join(sorted(config.replicas)).encode()).hexdigest()[:16]
@@ -224,6 +260,17 @@ http {{
                         'rt=$request_time key=$resworld_session_key upstream=$upstream_addr '
                         'upstream_status=$upstream_status request_id=$resworld_request_id';
     access_log {config.access_log} resworld;
+
+    # --- slow and hostile clients (docs/api.md, "Slow and hostile clients"): bounded here before a replica sees them
+    client_header_timeout {_ms(config.header_timeout_s)};
+    client_body_timeout {_ms(config.body_timeout_s)};
+    keepalive_timeout {_ms(config.keepalive_timeout_s)};
+    client_header_buffer_size 1k;
+    large_client_header_buffers 2 {config.max_header_bytes // 2};
+    limit_conn_zone $binary_remote_addr zone=resworld_per_client:10m;
+    limit_conn_zone $server_port zone=resworld_all:1m;
+    limit_conn_status 503;
+    limit_conn_log_level warn;
 
     # --- the routing key: path segment, else X-Session-Id, else ?session_id=, else any replica
     map $uri $resworld_path_session {{
@@ -264,6 +311,8 @@ http {{
         listen {listen};
         client_max_body_size {config.max_body_bytes};
         client_body_buffer_size 1m;
+        limit_conn resworld_per_client {config.max_connections_per_client};
+        limit_conn resworld_all {config.max_connections};
 
         proxy_http_version 1.1;
         proxy_set_header Host $http_host;
@@ -282,6 +331,9 @@ http {{
 
         error_page 502 504 =503 @no_replica;
         error_page 413 @too_large;
+        error_page 494 =431 @header_too_large;
+        error_page 400 @bad_request;
+        error_page 503 @too_many_connections;
 
         # a session's websockets (/v1/sessions/{{id}}/stream and any later ones): long idle reads
         location ~ ^/v1/sessions/[^/]+/[^/]+$ {{
@@ -298,6 +350,22 @@ http {{
             default_type application/json;
             add_header Retry-After {config.retry_after_s} always;
             return 503 '{_no_replica_body()}';
+        }}
+
+        location @header_too_large {{
+            default_type application/json;
+            return 431 '{header_too_large}';
+        }}
+
+        location @bad_request {{
+            default_type application/json;
+            return 400 '{bad_request}';
+        }}
+
+        location @too_many_connections {{
+            default_type application/json;
+            add_header Retry-After {config.retry_after_s} always;
+            return 503 '{too_many}';
         }}
 
         location @too_large {{

@@ -23,7 +23,7 @@ from fastapi.openapi.utils import get_openapi
 
 from resworld import __version__
 from resworld_runtime.manifest import Manifest
-from service.handlers import REQUEST_ID_HEADER, install_error_handlers
+from service.handlers import REQUEST_ID_HEADER, install_error_handlers, internal_error
 from service.loading import open_engine, warm_up
 from service.planner import PlanService
 from service.routes import api_routers
@@ -84,6 +84,13 @@ class RequestIdMiddleware:
         token = request_id_var.set(rid)
         try:
             await self.app(scope, receive, send_with_id)
+        except Exception as exc:
+            if scope["type"] != "http":
+                raise
+            # answered here, inside the request's context: logged once with its request id,
+            # sent with this replica's headers, and not re-raised, so the server neither logs
+            # it again nor closes a kept-alive connection over a reply that completed
+            await internal_error(scope, receive, send_with_id, exc, started=bool(status))
         finally:
             request_id_var.reset(token)
             if scope["type"] == "http" and status:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
@@ -67,15 +67,31 @@ def run(args: argparse.Namespace) -> int:
         print(f"resworld serve: {exc}", file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
-    uvicorn.run(
-        create_app(settings),
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        ws_max_size=settings.max_body_bytes,
-        timeout_graceful_shutdown=10,
-    )
+    uvicorn.run(create_app(settings), **uvicorn_options(settings))
     return 0
+
+
+def uvicorn_options(settings: "Settings") -> dict[str, Any]:
+    """``uvicorn.run`` keywords for ``settings``: uvicorn's own bounds where it has them,
+    and the HTTP protocol of :mod:`service.connections` for those it lacks (the header
+    deadline, the head size however it arrives, connection caps, Content-Length with
+    Transfer-Encoding)."""
+    from service.connections import protocol_class
+
+    return {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level,
+        # uvicorn's own loggers go through the root handler configure_logging sets up
+        # (one format, the request id where the line is logged inside a request)
+        "log_config": None,
+        "http": protocol_class(settings),
+        "ws_max_size": settings.max_body_bytes,
+        # h11 bounds an incomplete head itself; the protocol bounds a complete one
+        "h11_max_incomplete_event_size": settings.max_header_bytes,
+        "timeout_keep_alive": settings.keep_alive_timeout_s,
+        "timeout_graceful_shutdown": 10,
+    }
 
 
 def configure_logging(level: str) -> None:

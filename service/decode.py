@@ -6,22 +6,95 @@ images are taken: 8-bit RGB PNG and YCbCr/RGB JPEG; grayscale, alpha, palette,
 16-bit and CMYK images are refused rather than silently converted (the model was
 trained on RGB camera frames, and a silent conversion hides a client bug). Output is
 always uint8 RGB (H, W, 3), C-contiguous.
+
+The file must end where the image ends (a PNG at its ``IEND`` chunk, its chunk
+structure and CRCs checked first, a JPEG at its ``EOI`` marker), and its size is
+bounded by the pixels it holds (:func:`max_file_bytes`): a trailer is a client bug
+or a smuggled payload, never part of the picture. Whatever a decoder raises on a
+malformed file (Pillow raises ``SyntaxError``, ``IndexError``, ``struct.error`` among
+others on broken chunks) is a 422 ``bad_image`` naming the camera, never a 500; only
+``MemoryError`` (and what is no ``Exception``) propagates.
 """
 
 from __future__ import annotations
 
 import io
+import zlib
 
 import numpy as np
 import simplejpeg
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
-from service.errors import InvalidInput, PayloadTooLarge
+from service.errors import InvalidInput, PayloadTooLarge, ServiceError
 
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_COLORSPACES = ("YCbCr", "RGB")
 PNG_COLOR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale + alpha", 6: "RGBA"}
+PNG_CRITICAL = (b"IHDR", b"PLTE", b"IDAT", b"IEND")
+JPEG_EOI = b"\xff\xd9"
+# room for metadata (EXIF, ICC profiles, comments) on top of the pixel bound below
+METADATA_ALLOWANCE_BYTES = 256 * 1024
+
+
+def max_file_bytes(width: int, height: int) -> int:
+    """The largest file accepted for a ``width`` x ``height`` RGB image.
+
+    Twice the raw RGB size plus :data:`METADATA_ALLOWANCE_BYTES`: neither a JPEG (even at
+    quality 100) nor a PNG (deflate's worst case adds ~0.03 %) needs more for its pixels.
+    """
+    return 2 * width * height * 3 + METADATA_ALLOWANCE_BYTES
+
+
+def _check_extent(data: bytes, width: int, height: int, kind: str, field: str) -> None:
+    """Refuse a file with bytes after its end marker, or one far larger than its pixels need."""
+    limit = max_file_bytes(width, height)
+    if len(data) > limit:
+        raise InvalidInput(
+            f"{kind} file of {len(data)} bytes for {width}x{height} pixels; at most {limit} bytes are accepted "
+            "(trailing data after the image is refused)",
+            field,
+            code="bad_image",
+        )
+    if kind == "PNG":
+        check_png_chunks(data, field)
+    elif not data.endswith(JPEG_EOI):
+        raise InvalidInput(
+            "JPEG does not end with its EOI marker (FF D9): truncated, or trailing data after the image", field, code="bad_image"
+        )
+
+
+def check_png_chunks(data: bytes, field: str) -> None:
+    """Walk a PNG's chunks (headers and CRCs only, no decoding): the structure the format requires.
+
+    Every chunk within the file with a 4-letter type and its CRC right; no unknown critical
+    chunk (an upper-case first letter: the format says a decoder must refuse one, Pillow
+    skips it); the last chunk ``IEND``, with nothing after it.
+    """
+    pos, end = len(PNG_MAGIC), len(data)
+    while True:
+        if pos + 12 > end:
+            raise InvalidInput(f"truncated PNG: a chunk at byte {pos} runs past the end (no IEND)", field, code="bad_image")
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        if length > end - pos - 12:
+            raise InvalidInput(f"truncated PNG: chunk {kind!r} at byte {pos} claims {length} bytes", field, code="bad_image")
+        if not kind.isalpha() or not kind.isascii():
+            raise InvalidInput(f"PNG chunk at byte {pos} has the type {kind!r}, not four letters", field, code="bad_image")
+        if kind[:1].isupper() and kind not in PNG_CRITICAL:
+            raise InvalidInput(f"PNG has an unknown critical chunk {kind.decode()!r}", field, code="bad_image")
+        crc = int.from_bytes(data[pos + 8 + length : pos + 12 + length], "big")
+        if zlib.crc32(data[pos + 4 : pos + 8 + length]) != crc:
+            raise InvalidInput(f"PNG chunk {kind.decode()!r} at byte {pos} fails its CRC", field, code="bad_image")
+        pos += 12 + length
+        if kind == b"IEND":
+            break
+    if pos != end:
+        raise InvalidInput(f"PNG has {end - pos} bytes after its IEND chunk; trailing data is refused", field, code="bad_image")
+
+
+def _undecodable(kind: str, exc: BaseException, field: str) -> InvalidInput:
+    return InvalidInput(f"undecodable {kind}: {type(exc).__name__}: {exc}", field, code="bad_image")
 
 
 def image_format(data: bytes) -> str | None:
@@ -62,17 +135,24 @@ def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, fie
     if kind == "jpeg":
         try:
             height, width, colorspace, _ = simplejpeg.decode_jpeg_header(data)
-        except ValueError as exc:
-            raise InvalidInput(f"undecodable JPEG: {exc}", field, code="bad_image") from None
+        except MemoryError:
+            raise
+        except Exception as exc:  # a malformed header: whatever the decoder raises, the client sent it
+            raise _undecodable("JPEG", exc, field) from None
         _check_size(width, height, expected_hw, max_pixels, field)
+        _check_extent(data, width, height, "JPEG", field)
         if colorspace not in JPEG_COLORSPACES:
             raise InvalidInput(
                 f"JPEG colour space {colorspace}; the model takes colour (YCbCr or RGB) images", field, code="bad_image"
             )
         try:
             pixels = simplejpeg.decode_jpeg(data, colorspace="RGB")
-        except ValueError as exc:
-            raise InvalidInput(f"undecodable JPEG: {exc}", field, code="bad_image") from None
+        except MemoryError:
+            raise
+        except Exception as exc:
+            raise _undecodable("JPEG", exc, field) from None
+        if pixels.shape != (height, width, 3):
+            raise InvalidInput("undecodable JPEG: the header and the image disagree", field, code="bad_image")
         return np.ascontiguousarray(pixels)
     if kind == "png":
         width, height, depth, color = png_header(data, field)
@@ -84,16 +164,19 @@ def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, fie
                 field,
                 code="bad_image",
             )
+        _check_extent(data, width, height, "PNG", field)
         try:
             with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
                 if img.size != (width, height) or img.mode != "RGB":
                     raise InvalidInput("undecodable PNG: the header and the image disagree", field, code="bad_image")
                 img.load()
                 pixels = np.asarray(img, dtype=np.uint8)
-        except (InvalidInput, PayloadTooLarge):
+        except (ServiceError, MemoryError):
             raise
-        except (OSError, ValueError, UnidentifiedImageError, Image.DecompressionBombError) as exc:
-            raise InvalidInput(f"undecodable PNG: {exc}", field, code="bad_image") from None
+        except Exception as exc:  # Pillow raises SyntaxError, IndexError, struct.error, zlib.error, ... on broken chunks
+            raise _undecodable("PNG", exc, field) from None
+        if pixels.shape != (height, width, 3):
+            raise InvalidInput("undecodable PNG: the header and the image disagree", field, code="bad_image")
         return np.ascontiguousarray(pixels)
     raise InvalidInput("image is neither JPEG nor PNG (checked by its first bytes)", field, code="bad_image")
 

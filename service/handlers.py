@@ -9,6 +9,7 @@ without a traceback. Each is counted by reason in ``resworld_failures_total``.
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -64,11 +65,27 @@ async def http_error(request: Request, exc: Exception) -> Response:
 
 
 async def unexpected(request: Request, exc: Exception) -> Response:
+    """The last resort (Starlette's outermost layer): what escaped the request-id middleware."""
     log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     response = _reply(request, InternalError())
     # this handler answers outside the middleware's send wrapper, so it sets the id itself
     response.headers[REQUEST_ID_HEADER] = getattr(request.state, "request_id", "-")
     return response
+
+
+async def internal_error(scope: dict, receive: Any, send: Any, exc: Exception, started: bool) -> None:
+    """An exception no handler took, answered by the request-id middleware as 500 ``internal``.
+
+    One log line with the traceback (the caller's context carries the request id). A reply
+    already begun cannot turn into a 500: it is left unfinished, and the server closes
+    that one connection.
+    """
+    request = Request(scope, receive)
+    if started:
+        log.error("error on %s %s after the reply began", request.method, request.url.path, exc_info=exc)
+        return
+    log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    await _reply(request, InternalError())(scope, receive, send)
 
 
 def install_error_handlers(app: FastAPI) -> None:

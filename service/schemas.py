@@ -4,7 +4,8 @@ The clients import these instead of redefining the payloads. One model serves
 both wire encodings:
 
 * JSON: ``bytes`` fields (``image``, ``pixels.data``) are base64 strings
-  (standard or URL-safe alphabet); parse with ``PlanRequest.model_validate_json``.
+  (standard or URL-safe alphabet, ``=`` padding required); parse with
+  ``PlanRequest.model_validate_json``.
 * msgpack (``Content-Type: application/msgpack``): the same map structure with
   ``bytes`` fields as msgpack bin; parse with ``PlanRequest.model_validate(msgpack.unpackb(body))``
   and build with ``msgpack.packb(request.model_dump())``.
@@ -22,10 +23,23 @@ intrinsics layout) live in ``service.validation``.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import re
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    create_model,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from resworld.commands import COMMANDS  # index order of the model's modes
@@ -70,12 +84,62 @@ SessionId = Annotated[
 ResetReason = Literal["session_start", "gap", "pose_jump", "client_reset", "evicted"]
 CommandName = Literal["right", "left", "straight"]
 
+
+@dataclass(frozen=True)
+class RangeChecked:
+    """Marks a numeric field whose range :mod:`service.validation` checks (``docs/api.md``, "Ranges").
+
+    Used where a bound needs the manifest (image size), geometry (a rigid pose, the
+    agreement of two poses) or a per-part limit (``ego_status``), so it cannot be a plain
+    ``ge``/``le``. ``bounds`` names what holds it: ``service.validation.PhysicalRanges`` or
+    ``InputSpec`` fields, or a check function there (``check_rigid``); the schema test
+    fails for a numeric field with neither this nor ``ge``/``le``, and for a name that
+    ``service.validation`` does not hold.
+    """
+
+    bounds: tuple[str, ...]
+
+
+def ranged(*bounds: str) -> RangeChecked:
+    """``RangeChecked`` of ``bounds``, short enough to sit in an ``Annotated``."""
+    return RangeChecked(tuple(bounds))
+
+
+UNIT_QUATERNION_TOLERANCE = 1e-3  # | |q| - 1 | accepted for a logged rotation quaternion
+
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Matrix3 = Annotated[list[Vector3], Field(min_length=3, max_length=3)]
 Row4 = Annotated[list[Finite], Field(min_length=4, max_length=4)]
 Matrix4 = Annotated[list[Row4], Field(min_length=4, max_length=4)]
 EgoStatus = Annotated[list[Finite], Field(min_length=9, max_length=9)]
+_BASE64 = re.compile(rb"[A-Za-z0-9+/_-]*={0,2}\Z")
+
+
+def strict_base64(value: Any, info: ValidationInfo) -> Any:
+    """A JSON ``bytes`` field: base64 with its padding, standard or URL-safe alphabet, nothing missing.
+
+    Pydantic's own decoder accepts a string without its padding, so a string that lost
+    its last character can still decode (to other bytes); this one refuses it. msgpack
+    bodies carry bin, which passes through (a str there is refused by the strict type).
+    """
+    if info.mode != "json" or not isinstance(value, str):
+        return value
+    raw = value.encode("ascii", errors="replace")
+    if len(raw) % 4 or _BASE64.match(raw) is None:
+        raise PydanticCustomError(
+            "base64",
+            "must be base64 with its padding (a multiple of 4 characters of A-Z a-z 0-9 + / or - _, "
+            "then = padding), got {length} characters",
+            {"length": len(value)},
+        )
+    try:
+        return base64.b64decode(raw.translate(bytes.maketrans(b"-_", b"+/")), validate=True)
+    except binascii.Error as exc:
+        raise PydanticCustomError("base64", "must be valid base64: {problem}", {"problem": str(exc)}) from None
+
+
+Base64Bytes = Annotated[bytes, BeforeValidator(strict_base64)]
 Waypoints = Annotated[list[list[float]], Field(description="(6, 2) cumulative waypoints, planning frame, metres")]
 
 
@@ -104,9 +168,11 @@ class _Wire(BaseModel):
 class RawPixels(_Wire):
     """Decoded pixels instead of an encoded image: ``shape`` (H, W, 3), uint8 RGB, row-major."""
 
-    shape: Annotated[list[int], Field(min_length=3, max_length=3, description="[height, width, 3]")]
+    shape: Annotated[
+        list[int], Field(min_length=3, max_length=3, description="[height, width, 3]"), ranged("image_hw", "max_pixels")
+    ]
     dtype: Literal["uint8"] = "uint8"
-    data: bytes = Field(description="height * width * 3 bytes, RGB, row-major")
+    data: Base64Bytes = Field(description="height * width * 3 bytes, RGB, row-major")
 
 
 class CameraInput(_Wire):
@@ -118,12 +184,20 @@ class CameraInput(_Wire):
     there (original pixel (u, v), depth d -> post_rot @ (u, v, d) + post_tran).
     """
 
-    image: bytes | None = Field(None, description="JPEG or PNG bytes (base64 in JSON)")
+    image: Base64Bytes | None = Field(None, description="JPEG or PNG bytes (base64 in JSON)")
     pixels: RawPixels | None = Field(None, description="raw uint8 RGB pixels instead of an encoded image")
-    intrinsics: Matrix3 = Field(description="3x3 [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels of the original image")
-    cam_to_ego: Matrix4 = Field(description="4x4 rigid camera-to-ego transform (OpenCV camera axes)")
-    post_rot: Matrix3 | None = Field(None, description="3x3 image-augmentation rotation/scale; default identity")
-    post_tran: Vector3 | None = Field(None, description="3-vector image-augmentation translation; default zero")
+    intrinsics: Annotated[
+        Matrix3, ranged("min_focal_per_side", "max_focal_per_side", "max_principal_margin", "max_focal_px", "max_abs_principal_px")
+    ] = Field(description="3x3 [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels of the original image")
+    cam_to_ego: Annotated[Matrix4, ranged("max_abs_camera_offset_m", "check_rigid")] = Field(
+        description="4x4 rigid camera-to-ego transform (OpenCV camera axes)"
+    )
+    post_rot: Annotated[Matrix3, ranged("max_abs_post_rot", "min_abs_post_rot_det", "max_abs_post_rot_det")] | None = Field(
+        None, description="3x3 image-augmentation rotation/scale; default identity"
+    )
+    post_tran: Annotated[Vector3, ranged("max_abs_post_tran_px")] | None = Field(
+        None, description="3-vector image-augmentation translation; default zero"
+    )
 
     @model_validator(mode="after")
     def _one_image(self) -> "CameraInput":
@@ -140,14 +214,19 @@ class LoggedPose(_Wire):
     matrix cannot carry; and it describes the LiDAR keyframe's pose, not the key camera's.
     """
 
-    translation: Vector3 = Field(description="ego position in the global frame, metres")
-    rotation: Row4 = Field(description="ego-to-global rotation quaternion (w, x, y, z) as logged, unit norm")
+    translation: Annotated[Vector3, ranged("max_abs_position_m", "max_can_bus_offset_m")] = Field(
+        description="ego position in the global frame, metres; within max_can_bus_offset_m of ego_to_global's"
+    )
+    rotation: Annotated[Row4, ranged("max_quaternion_norm_error", "max_can_bus_angle_deg")] = Field(
+        description="ego-to-global rotation quaternion (w, x, y, z) as logged, unit norm; within "
+        "max_can_bus_angle_deg of ego_to_global's rotation"
+    )
 
     @field_validator("rotation")
     @classmethod
     def _unit(cls, value: list[float]) -> list[float]:
         norm = sum(v * v for v in value) ** 0.5
-        if abs(norm - 1.0) > 1e-3:
+        if not abs(norm - 1.0) <= UNIT_QUATERNION_TOLERANCE:
             raise ValueError(f"rotation must be a unit quaternion (w, x, y, z), got norm {norm:.6g}")
         return value
 
@@ -155,13 +234,19 @@ class LoggedPose(_Wire):
 class FrameBase(_Wire):
     """The fields every frame carries, whatever the endpoint."""
 
-    timestamp: Finite = Field(description="capture time in seconds; strictly increasing within a session")
+    timestamp: Annotated[Finite, ranged("max_abs_timestamp_s")] = Field(
+        description="capture time in seconds; strictly increasing within a session"
+    )
     command: Literal["right", "left", "straight", 0, 1, 2] = Field(
         description='driving command: "right"|"left"|"straight" or 0|1|2'
     )
-    ego_to_global: Matrix4 = Field(description="4x4 rigid ego pose (ego-to-global) at this frame")
+    ego_to_global: Annotated[Matrix4, ranged("max_abs_position_m", "check_rigid")] = Field(
+        description="4x4 rigid ego pose (ego-to-global) at this frame"
+    )
     cameras: dict[str, CameraInput] = Field(description="one entry per camera of the model's rig, by name")
-    ego_status: EgoStatus | None = Field(
+    ego_status: Annotated[
+        EgoStatus, ranged("max_abs_acceleration_mps2", "max_abs_rotation_rate_rps", "max_abs_speed_mps")
+    ] | None = Field(
         None,
         description="optional 9 values in ego axes: acceleration xyz (m/s^2), rotation rate xyz (rad/s), velocity xyz (m/s)",
     )
@@ -175,8 +260,10 @@ class FrameBase(_Wire):
     @field_validator("command", mode="before")
     @classmethod
     def _no_bool(cls, value: Any) -> Any:
-        if isinstance(value, bool):  # bool is an int subclass; True is not a command
-            raise ValueError('command must be "right", "left", "straight", 0, 1 or 2')
+        # bool is an int subclass (True is not a command), and a Literal compares by value,
+        # so 2.0 would pass as 2 although the contract says integer
+        if isinstance(value, (bool, float)):
+            raise ValueError(f'command must be "right", "left", "straight", 0, 1 or 2 (an integer), got {value!r}')
         return value
 
     @property

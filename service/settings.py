@@ -72,6 +72,38 @@ class Settings(BaseSettings):
         256 * 1024 * 1024, gt=0, description="bytes of plan bodies admitted at once; beyond: 503 before the body is read"
     )
 
+    min_body_rate_bytes_s: float = Field(
+        16 * 1024,
+        ge=0,
+        description="a plan body must keep arriving at this average rate once body_rate_grace_s has passed, else 408 and "
+        "closed (0: off); what keeps trickling bodies from holding in-flight slots",
+    )
+    body_rate_grace_s: float = Field(2.0, ge=0, description="time a body may take before min_body_rate_bytes_s applies")
+    max_receiving_per_client: int = Field(
+        16,
+        ge=0,
+        description="admitted plan requests of one client address whose bodies are still arriving; beyond: 503 `overloaded` "
+        "for that address only (0: no share)",
+    )
+
+    # --- connections (service/connections.py; docs/api.md, "Slow and hostile clients")
+    header_timeout_s: float = Field(
+        5.0, gt=0, description="a request head not complete this long after the connection opened (or its first byte) gets 408 and is closed"
+    )
+    max_header_bytes: int = Field(
+        16 * 1024, ge=1024, description="request line plus headers, however the bytes arrive; beyond: 431 and closed"
+    )
+    keep_alive_timeout_s: float = Field(5.0, gt=0, description="idle time between requests after which a connection is closed")
+    max_connections: int = Field(
+        2048, gt=0, description="open connections (HTTP and websocket) at once; the one beyond gets 503 and is closed"
+    )
+    max_connections_per_client: int = Field(
+        128,
+        ge=0,
+        description="open connections from one client address; the one beyond gets 503 and is closed (0: no cap; behind a "
+        "proxy every connection comes from the proxy's address)",
+    )
+
     # --- sessions
     session_ttl_s: float = Field(300.0, gt=0, description="idle time after which a session is evicted")
     max_sessions: int = Field(1024, gt=0, description="live sessions; a new one beyond this gets 503")
@@ -147,4 +179,6 @@ class Settings(BaseSettings):
                 raise ValueError(f"store_url must be redis://host:port/db (Redis or Valkey), got {self.store_url!r}")
         if self.max_inflight_bytes < self.max_body_bytes:
             raise ValueError("max_inflight_bytes must be >= max_body_bytes (else a largest body could never be admitted)")
+        if self.max_connections_per_client > self.max_connections:
+            raise ValueError("max_connections_per_client must be <= max_connections")
         return self

@@ -19,7 +19,7 @@ from resworld.geometry import can_bus_row, check_rigid, pose_from_record
 from service.decode import decode_image, raw_pixels
 from service.types import FrameInput
 from service.errors import InvalidInput, field_path
-from service.schemas import CameraInput, FrameBase
+from service.schemas import UNIT_QUATERNION_TOLERANCE, CameraInput, FrameBase
 
 # last named field of a pydantic error location -> error code
 FIELD_CODES = {
@@ -74,6 +74,13 @@ class PhysicalRanges:
         max_abs_timestamp_s: |timestamp|, seconds (1e10 s is the year 2286 in Unix time).
         max_focal_px: fx and fy, pixels of the original image (> 0).
         max_abs_principal_px: |cx| and |cy|, pixels.
+        min_focal_per_side, max_focal_per_side: the focal lengths on the model's input image
+            (``post_rot``/``post_tran`` applied to ``intrinsics``) as a multiple of its longer
+            side: 0.05 is a ~170 degree lens, 50 a ~1 degree telephoto.
+        max_principal_margin: the principal point on the model's input image lies within
+            this many image widths (heights) outside the image.
+        min_abs_post_rot_det, max_abs_post_rot_det: |det(post_rot)|: a resize by 0.01 .. 100
+            per image axis (a singular or near-singular augmentation is no resize).
         max_abs_camera_offset_m: |x|, |y|, |z| of a camera in the ego frame (cam_to_ego), metres.
         max_abs_position_m: |x|, |y|, |z| of the ego in the global frame (ego_to_global), metres.
         max_abs_post_rot: |entry| of the image-augmentation matrix (a resize scale is ~0.1 .. 10).
@@ -81,6 +88,11 @@ class PhysicalRanges:
         max_abs_acceleration_mps2: |a| per axis of ego_status[0:3], m/s^2 (10 g).
         max_abs_rotation_rate_rps: |omega| per axis of ego_status[3:6], rad/s.
         max_abs_speed_mps: |v| per axis of ego_status[6:9], m/s (360 km/h).
+        max_quaternion_norm_error: | |q| - 1 | of ``can_bus_pose.rotation``.
+        max_can_bus_offset_m, max_can_bus_angle_deg: how far ``can_bus_pose`` may be from
+            ``ego_to_global``. nuScenes logs it at the LIDAR_TOP keyframe, at most ~50 ms
+            from the key camera's pose (< 1 m and < 1 degree at highway speed); a larger
+            gap is a pose of another frame or another car, and moves every plan.
     """
 
     max_abs_timestamp_s: float = 1e10
@@ -93,6 +105,14 @@ class PhysicalRanges:
     max_abs_acceleration_mps2: float = 100.0
     max_abs_rotation_rate_rps: float = 10.0
     max_abs_speed_mps: float = 100.0
+    min_focal_per_side: float = 0.05
+    max_focal_per_side: float = 50.0
+    max_principal_margin: float = 1.0
+    min_abs_post_rot_det: float = 1e-4
+    max_abs_post_rot_det: float = 1e4
+    max_quaternion_norm_error: float = UNIT_QUATERNION_TOLERANCE
+    max_can_bus_offset_m: float = 5.0
+    max_can_bus_angle_deg: float = 5.0
 
 
 def check_range(values: np.ndarray, limit: float, what: str, field: str, code: str) -> None:
@@ -126,6 +146,40 @@ def check_intrinsics(k: np.ndarray, field: str, ranges: PhysicalRanges = Physica
         raise InvalidInput("intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]", field, code="bad_intrinsics")
 
 
+def check_input_intrinsics(
+    k: np.ndarray, post_rot: np.ndarray, post_tran: np.ndarray, image_hw: tuple[int, int], field: str, ranges: PhysicalRanges
+) -> None:
+    """The camera as the model sees it: ``intrinsics`` after the augmentation, against the input image size.
+
+    The raw intrinsics are in pixels of an original image whose size the service never
+    sees, so their relative range is checked here, on the image the model gets.
+    """
+    aug = np.eye(3)
+    aug[:2, :2], aug[:2, 2] = post_rot[:2, :2], post_tran[:2]
+    seen = aug @ k
+    height, width = image_hw
+    side = max(height, width)
+    focal = np.linalg.norm(seen[:2, :2], axis=0)  # per image axis, any in-plane rotation of the augmentation included
+    low, high = ranges.min_focal_per_side * side, ranges.max_focal_per_side * side
+    if not (np.all(focal >= low) and np.all(focal <= high)):
+        raise InvalidInput(
+            f"focal lengths on the {width}x{height} input image (post_rot applied) are {focal[0]:g}, {focal[1]:g} px; "
+            f"they must be within {low:g} .. {high:g} px ({ranges.min_focal_per_side:g} .. "
+            f"{ranges.max_focal_per_side:g} x the longer side)",
+            field,
+            code="bad_intrinsics",
+        )
+    margin = ranges.max_principal_margin
+    cx, cy = seen[0, 2], seen[1, 2]
+    if not (-margin * width <= cx <= (1 + margin) * width and -margin * height <= cy <= (1 + margin) * height):
+        raise InvalidInput(
+            f"principal point on the {width}x{height} input image (post_rot/post_tran applied) is ({cx:g}, {cy:g}); "
+            f"it must lie within {margin:g} image sizes of the image",
+            field,
+            code="bad_intrinsics",
+        )
+
+
 def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.ndarray, ...]:
     ranges = spec.ranges
     k = np.asarray(cam.intrinsics, dtype=np.float64)
@@ -137,8 +191,14 @@ def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.nd
         raise InvalidInput(f"cam_to_ego {problem}", join(field, "cam_to_ego"), code="bad_pose")
     post_rot = np.eye(3) if cam.post_rot is None else np.asarray(cam.post_rot, dtype=np.float64)
     check_range(post_rot, ranges.max_abs_post_rot, "post_rot entries", join(field, "post_rot"), "bad_augmentation")
-    if abs(np.linalg.det(post_rot)) < 1e-9:
-        raise InvalidInput("post_rot must be invertible", join(field, "post_rot"), code="bad_augmentation")
+    det = abs(float(np.linalg.det(post_rot)))
+    if not ranges.min_abs_post_rot_det <= det <= ranges.max_abs_post_rot_det:
+        raise InvalidInput(
+            f"|det(post_rot)| is {det:g}; it must be within {ranges.min_abs_post_rot_det:g} .. "
+            f"{ranges.max_abs_post_rot_det:g} (a resize by 0.01 .. 100 per axis)",
+            join(field, "post_rot"),
+            code="bad_augmentation",
+        )
     post_tran = np.zeros(3) if cam.post_tran is None else np.asarray(cam.post_tran, dtype=np.float64)
     check_range(post_tran, ranges.max_abs_post_tran_px, "post_tran entries (pixels)", join(field, "post_tran"), "bad_augmentation")
     if cam.image is not None:
@@ -146,6 +206,8 @@ def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.nd
     else:
         assert cam.pixels is not None, "schema guarantees image or pixels"
         pixels = raw_pixels(cam.pixels.shape, cam.pixels.data, spec.image_hw, spec.max_pixels, join(field, "pixels"))
+    # after the image: its size is what these ranges are relative to, and a wrong size is the first thing to fix
+    check_input_intrinsics(k, post_rot, post_tran, spec.image_hw, join(field, "intrinsics"), ranges)
     return pixels, k, c2e, post_rot, post_tran
 
 
@@ -166,6 +228,8 @@ def check_frame(frame: FrameBase, spec: InputSpec, field: str) -> np.ndarray:
     problem = check_rigid(pose)
     if problem:
         raise InvalidInput(f"ego_to_global {problem}", join(field, "ego_to_global"), code="bad_pose")
+    if frame.can_bus_pose is not None:
+        check_can_bus_pose(frame.can_bus_pose.translation, frame.can_bus_pose.rotation, pose, join(field, "can_bus_pose"), ranges)
     missing = [c for c in spec.cameras if c not in frame.cameras]
     if missing:
         raise InvalidInput(
@@ -181,6 +245,34 @@ def check_frame(frame: FrameBase, spec: InputSpec, field: str) -> np.ndarray:
             code="unknown_camera",
         )
     return pose
+
+
+def check_can_bus_pose(
+    translation: list[float], rotation_wxyz: list[float], pose: np.ndarray, field: str, ranges: PhysicalRanges
+) -> None:
+    """The logged pose must be a position in range and agree with ``pose`` (ego_to_global).
+
+    The CAN-bus vector is built from this pose while the history is aligned by
+    ``ego_to_global``: two poses far apart would plan from a place the car is not.
+    """
+    t = np.asarray(translation, dtype=np.float64)
+    check_range(t, ranges.max_abs_position_m, "ego position (metres)", join(field, "translation"), "bad_pose")
+    offset = float(np.linalg.norm(t - pose[:3, 3]))
+    if not offset <= ranges.max_can_bus_offset_m:
+        raise InvalidInput(
+            f"can_bus_pose.translation is {offset:.6g} m from ego_to_global's; at most {ranges.max_can_bus_offset_m:g} m",
+            join(field, "translation"),
+            code="bad_pose",
+        )
+    logged = pose_from_record(t, np.asarray(rotation_wxyz, dtype=np.float64))[:3, :3]
+    cos = (float(np.trace(logged.T @ pose[:3, :3])) - 1.0) / 2.0
+    angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    if not angle <= ranges.max_can_bus_angle_deg:
+        raise InvalidInput(
+            f"can_bus_pose.rotation is {angle:.4g} degrees from ego_to_global's; at most {ranges.max_can_bus_angle_deg:g} degrees",
+            join(field, "rotation"),
+            code="bad_pose",
+        )
 
 
 @dataclass(frozen=True, eq=False)

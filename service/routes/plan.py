@@ -37,9 +37,13 @@ def plan_router(settings: Settings, auth: list[Any]) -> APIRouter:
         try:
             binary = is_msgpack(request.headers.get("content-type"))
             declared = declared_length(request, settings.max_body_bytes)
-            with service.gate.admit(declared) as ticket:  # before the body is read: 503 at once when full
+            client = request.client.host if request.client else None
+            with service.gate.admit(declared, client) as ticket:  # before the body is read: 503 at once when full
                 body_deadline = min(deadline, arrival + settings.body_timeout_s)
-                body = await read_body(request, settings.max_body_bytes, ticket, body_deadline)
+                body = await read_body(
+                    request, settings.max_body_bytes, ticket, body_deadline,
+                    min_rate_bytes_s=settings.min_body_rate_bytes_s, grace_s=settings.body_rate_grace_s,
+                )
                 req = await parse_off_loop(plan_model, body, binary)
                 frames = [(f.session_id, f, f"frames[{i}]") for i, f in enumerate(req.frames)]
                 results = await service.plan(frames, req.all_modes, arrival, deadline)

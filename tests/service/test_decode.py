@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import io
+import struct
+import zlib
 
 import numpy as np
 import pytest
 import simplejpeg
 from PIL import Image
 
-from service.decode import decode_image, raw_pixels
+from service.decode import decode_image, max_file_bytes, raw_pixels
 from service.errors import InvalidInput, PayloadTooLarge
 
 HW = (24, 40)
@@ -109,3 +111,63 @@ def test_raw_pixels(image):
     with pytest.raises(InvalidInput) as info:
         raw_pixels([HW[0], HW[1], 4], image.tobytes(), HW, 10**6, "p")
     assert info.value.field == "p.shape"
+
+
+def test_a_png_must_end_at_its_iend_chunk(image):
+    data = png(image)
+    for trailer in (b"\x00", b"garbage", data):
+        with pytest.raises(InvalidInput) as info:
+            decode_image(data + trailer, HW, 10**6, FIELD)
+        assert (info.value.code, info.value.field) == ("bad_image", FIELD)
+        assert "after its IEND" in info.value.message or "bytes for" in info.value.message
+
+
+def test_png_chunks_are_walked_before_pillow(image):
+    data = png(image)
+    ihdr_crc = data[:29] + bytes(4) + data[33:]
+    with pytest.raises(InvalidInput, match="fails its CRC"):
+        decode_image(ihdr_crc, HW, 10**6, FIELD)
+    unknown_critical = data[:33] + chunk(b"ABCD", b"") + data[33:]
+    with pytest.raises(InvalidInput, match="unknown critical chunk"):
+        decode_image(unknown_critical, HW, 10**6, FIELD)
+    not_letters = data[:33] + chunk(b"ab1d", b"") + data[33:]
+    with pytest.raises(InvalidInput, match="not four letters"):
+        decode_image(not_letters, HW, 10**6, FIELD)
+    ancillary = data[:33] + chunk(b"tEXt", b"Comment\x00fine") + data[33:]
+    np.testing.assert_array_equal(decode_image(ancillary, HW, 10**6, FIELD), image)
+
+
+def test_a_jpeg_must_end_at_its_eoi_marker_and_stay_near_its_pixel_size(image):
+    data = simplejpeg.encode_jpeg(image, quality=95)
+    with pytest.raises(InvalidInput, match="EOI marker"):
+        decode_image(data + b"\x00", HW, 10**6, FIELD)
+    padded = data[:-2] + bytes(max_file_bytes(HW[1], HW[0])) + data[-2:]  # ends in EOI, but far too large
+    with pytest.raises(InvalidInput, match="at most") as info:
+        decode_image(padded, HW, 10**6, FIELD)
+    assert info.value.field == FIELD and info.value.code == "bad_image"
+    assert decode_image(data, HW, 10**6, FIELD).shape == (*HW, 3)
+
+
+@pytest.mark.parametrize("error", [SyntaxError("broken PNG file"), IndexError("index out of range"), struct.error("unpack")])
+def test_whatever_pillow_raises_is_bad_image(image, monkeypatch, error):
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(Image, "open", broken)
+    with pytest.raises(InvalidInput) as info:
+        decode_image(png(image), HW, 10**6, FIELD)
+    assert (info.value.code, info.value.field) == ("bad_image", FIELD)
+    assert type(error).__name__ in info.value.message
+
+
+def test_memory_error_is_not_turned_into_a_client_error(image, monkeypatch):
+    def exhausted(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(Image, "open", exhausted)
+    with pytest.raises(MemoryError):
+        decode_image(png(image), HW, 10**6, FIELD)
+
+
+def chunk(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))

@@ -2,7 +2,7 @@
 
 Raw sockets where a well-behaved HTTP client cannot misbehave enough: a body that
 stalls, a client that leaves mid-body, a request over the in-flight bound, a
-websocket message over the size limit, headers larger than uvicorn reads; and one
+websocket message over the size limit, headers over the head limit; and one
 session that sends 1500 frames 0.5 ms apart, which must not grow memory past the
 settings.
 """
@@ -154,20 +154,20 @@ def test_an_oversized_websocket_message_closes_the_stream_not_the_session(server
         assert result["history"]["reset"] is False and result["history"]["frames"][1]["timestamp"] == 0.0
 
 
-def test_headers_over_uvicorns_limit_get_its_plain_400(server):
-    """Errors uvicorn answers itself (docs/api.md, "Errors the server answers itself") are not envelopes."""
+def test_headers_over_the_limit_get_431_before_the_app(server):
+    """A head over ``max_header_bytes`` is refused by the protocol (service/connections.py), not the app."""
     sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
     sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: ")
     try:
-        for _ in range(256):  # 1 MiB of header, as a slow client sends it: h11 stops buffering past ~16 KiB
+        for _ in range(256):  # 1 MiB of header, as a slow client sends it: buffering stops past max_header_bytes
             sock.sendall(b"a" * 4096)
         sock.sendall(b"\r\n\r\n")
     except (BrokenPipeError, ConnectionResetError):
         pass  # the server answered and closed before the rest was sent
     reply = sock.recv(65536)  # its answer is read before the reset that follows the unread rest
     sock.close()
-    assert reply.startswith(b"HTTP/1.1 400 Bad Request"), reply[:200]
-    assert b"text/plain" in reply and b'"error"' not in reply
+    assert reply.startswith(b"HTTP/1.1 431"), reply[:200]
+    assert b'"code":"header_too_large"' in reply and b"connection: close" in reply.lower()
     assert httpx.get(server.url + "/healthz", timeout=10).status_code == 200
 
 

@@ -7,8 +7,10 @@ same router in front of real ``resworld serve`` replicas.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import socket
 import threading
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -121,6 +123,9 @@ def test_generated_config_passes_nginx_t_and_keeps_every_path_in_the_prefix(tmp_
     assert f"client_max_body_size {64 * 1024 * 1024};" in text
     assert f"proxy_next_upstream_tries {replicas};" in text
     assert "proxy_next_upstream error timeout http_502 http_503 non_idempotent;" in text
+    assert "client_header_timeout 5000ms;" in text and "client_body_timeout 10000ms;" in text
+    assert "large_client_header_buffers 2 8192;" in text and "limit_conn resworld_per_client 128;" in text
+    assert text.count("max_conns=128;") == replicas
     paths = re.findall(r"(?<![\w.$:/])(/[\w./-]+)", "\n".join(line.split("#")[0] for line in text.splitlines()))
     files = [p for p in paths if not p.startswith("/v1/") and p != "/"]
     assert files and all(p.startswith(str(tmp_path)) for p in files), files
@@ -138,6 +143,10 @@ def test_generated_config_passes_nginx_t_and_keeps_every_path_in_the_prefix(tmp_
         ("max_body_bytes", {"max_body_bytes": 0}),
         ("read_timeout_s", {"read_timeout_s": 0.0}),
         ("prefix", {"prefix": Path("relative")}),
+        ("header_timeout_s", {"header_timeout_s": 0.0}),
+        ("max_connections_per_client", {"max_connections_per_client": 0}),
+        ("max_header_bytes", {"max_header_bytes": 100}),
+        ("replica_max_connections", {"replica_max_connections": 8, "keepalive": 32}),
     ],
 )
 def test_bad_router_config_names_the_field(tmp_path, field, kw):
@@ -235,3 +244,58 @@ def test_router_answers_with_the_service_error_envelope(tmp_path, nginx_binary, 
         down = client.get("/v1/sessions/a")
         assert down.status_code == 503 and down.headers["retry-after"] == "1"
         assert down.json()["error"]["code"] == "no_replica"
+
+
+# --------------------------------------------------------------------------- slow and hostile clients
+
+
+def _raw(router: Nginx, data: bytes, source: str = "127.0.0.1") -> bytes:
+    """Send ``data`` from ``source`` and read until nginx closes the connection."""
+    with socket.create_connection(("127.0.0.1", router.config.port), timeout=20, source_address=(source, 0)) as sock:
+        sock.sendall(data)
+        chunks = []
+        with contextlib.suppress(ConnectionResetError):
+            while chunk := sock.recv(65536):
+                chunks.append(chunk)
+        return b"".join(chunks)
+
+
+def _code(reply: bytes) -> str:
+    return json.loads(reply.partition(b"\r\n\r\n")[2])["error"]["code"]
+
+
+def test_router_bounds_slow_and_hostile_clients(tmp_path, nginx_binary, stand_ins):
+    bounds = {"header_timeout_s": 1.0, "body_timeout_s": 3.0, "max_header_bytes": 4096, "max_connections_per_client": 2, "max_connections": 3}
+    get = b"GET /v1/model HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    pending = b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n{"  # a body that never completes
+    with _router(tmp_path, "router", stand_ins[:1], nginx_binary, **bounds) as router:
+        big = _raw(router, b"GET /v1/model HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 20_000 + b"\r\n\r\n")
+        assert big.startswith(b"HTTP/1.1 431") and _code(big) == "header_too_large", big[:200]
+        # an unfinished head and a stalled body are closed (nginx sends nothing back for either)
+        assert _raw(router, b"GET /v1/model HTTP/1.1\r\nHost: x\r\n") == b""
+        assert _raw(router, pending) == b""
+        smuggle = b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Length: 4\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n"
+        framing = _raw(router, smuggle)
+        assert framing.startswith(b"HTTP/1.1 400") and _code(framing) == "bad_request", framing[:200]
+
+        held: list[socket.socket] = []
+        try:
+            for source in ("127.0.0.3", "127.0.0.3"):
+                held.append(socket.create_connection(("127.0.0.1", router.config.port), timeout=20, source_address=(source, 0)))
+                held[-1].sendall(pending)
+            refused = _raw(router, get, "127.0.0.3")  # a third request from the same address
+            assert refused.startswith(b"HTTP/1.1 503") and _code(refused) == "too_many_connections", refused[:200]
+            assert b"Retry-After: 1" in refused
+            assert _raw(router, get, "127.0.0.4").startswith(b"HTTP/1.1 200")  # another address is served meanwhile
+            held.append(socket.create_connection(("127.0.0.1", router.config.port), timeout=20, source_address=("127.0.0.5", 0)))
+            held[-1].sendall(pending)
+            full = _raw(router, get, "127.0.0.6")  # three requests in progress: the total cap
+            assert full.startswith(b"HTTP/1.1 503") and _code(full) == "too_many_connections", full[:200]
+        finally:
+            for sock in held:
+                sock.close()
+        for _ in range(100):  # nginx frees the slots as it sees the closes
+            if _raw(router, get, "127.0.0.6").startswith(b"HTTP/1.1 200"):
+                break
+        else:
+            pytest.fail("the router's connection caps did not free after the clients closed")

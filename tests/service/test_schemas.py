@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import math
+import typing
+from collections.abc import Iterator
+from typing import Annotated, Any, Literal
 
 import msgpack
 import numpy as np
 import pytest
-from pydantic import ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from service.errors import field_path
-from service.schemas import ErrorResponse, FrameResult, PlanRequest, StreamFrame, command_index
+from service.schemas import ErrorResponse, FrameResult, PlanRequest, RangeChecked, StreamFrame, command_index
 from service.validation import from_validation_error
 
 EYE4 = np.eye(4).tolist()
@@ -124,3 +128,95 @@ def test_field_path():
 def test_reply_models_have_json_schemas():
     for model in (FrameResult, ErrorResponse, PlanRequest, StreamFrame):
         assert model.model_json_schema()["title"] == model.__name__
+
+
+# --------------------------------------------------------------------------- every number has a range
+
+
+def _range_of(metadata: list) -> bool:
+    """Whether ``metadata`` (of an ``Annotated`` or a field) bounds a number: ge/gt/le/lt, or a
+    :class:`RangeChecked` whose every bound is one ``service.validation`` holds."""
+    import annotated_types
+    from pydantic.fields import FieldInfo
+
+    from service import validation
+    from service.schemas import RangeChecked
+
+    known = {f.name for f in dataclasses.fields(validation.PhysicalRanges)} | {f.name for f in dataclasses.fields(validation.InputSpec)}
+    bounded = False
+    for item in metadata:
+        if isinstance(item, FieldInfo):
+            bounded |= _range_of(item.metadata)
+        elif isinstance(item, (annotated_types.Ge, annotated_types.Gt, annotated_types.Le, annotated_types.Lt, annotated_types.Interval)):
+            bounded = True
+        elif isinstance(item, RangeChecked):
+            unknown = [b for b in item.bounds if b not in known and not callable(getattr(validation, b, None))]
+            assert item.bounds and not unknown, f"RangeChecked names bounds service.validation does not hold: {unknown}"
+            bounded = True
+    return bounded
+
+
+def numbers_without_range(tp: Any, where: str = "", covered: bool = False) -> Iterator[str]:
+    """The numeric fields under ``tp`` (a request model, recursively) that have no range constraint."""
+    origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        base, *metadata = typing.get_args(tp)
+        yield from numbers_without_range(base, where, covered or _range_of(metadata))
+    elif isinstance(tp, type) and issubclass(tp, BaseModel):
+        for name, info in tp.model_fields.items():
+            yield from numbers_without_range(info.annotation, f"{tp.__name__}.{name}", _range_of(info.metadata))
+    elif tp in (int, float):
+        if not covered:
+            yield where
+    elif origin is Literal or tp in (bool, str, bytes, type(None)):
+        return  # no number, or a finite set of them
+    else:
+        args = typing.get_args(tp)
+        assert args, f"{where}: the walk does not know the type {tp!r}"
+        for arg in args:  # list[...], dict[...], X | None
+            yield from numbers_without_range(arg, where, covered)
+
+
+@pytest.mark.parametrize("model", [PlanRequest, StreamFrame], ids=lambda m: m.__name__)
+def test_every_number_a_client_sends_has_a_range(model):
+    assert list(numbers_without_range(model)) == []
+
+
+def test_the_range_walk_finds_an_unbounded_number():
+    class Loose(BaseModel):
+        bounded: Annotated[float, Field(ge=0.0, le=1.0)]
+        listed: list[Annotated[int, Field(gt=0)]]
+        free: dict[str, list[float]] | None = None
+
+    assert list(numbers_without_range(Loose)) == ["Loose.free"]
+    with pytest.raises(AssertionError, match="does not hold"):
+        list(numbers_without_range(Annotated[float, RangeChecked(("no_such_bound",))]))
+
+
+# --------------------------------------------------------------------------- strict integers, strict base64
+
+
+@pytest.mark.parametrize("value", [0.0, 1.0, 2.0])
+def test_a_float_command_is_refused_in_both_encodings(value):
+    body = {"frames": [frame(command=value)]}
+    for parse in (lambda: PlanRequest.model_validate_json(json.dumps(body)), lambda: PlanRequest.model_validate(body)):
+        with pytest.raises(ValidationError) as err:
+            parse()
+        problem = from_validation_error(err.value)
+        assert (problem.code, problem.field) == ("unknown_command", "frames[0].command")
+
+
+def test_base64_must_be_padded_and_complete():
+    data = b"\x89PNG fake data"  # 14 bytes: base64 ends in "="
+    text = base64.b64encode(data).decode()
+    assert text.endswith("=")
+    ok = PlanRequest.model_validate_json(json.dumps({"frames": [frame(cameras={"CAM_FRONT": camera(image=text)})]}))
+    assert ok.frames[0].cameras["CAM_FRONT"].image == data
+    for bad in (text.rstrip("="), text[:-2], text[:5] + "\n" + text[6:], text + "====", "é" * 4):
+        body = json.dumps({"frames": [frame(cameras={"CAM_FRONT": camera(image=bad)})]})
+        with pytest.raises(ValidationError) as err:
+            PlanRequest.model_validate_json(body)
+        problem = from_validation_error(err.value)
+        assert (problem.code, problem.field) == ("bad_image", "frames[0].cameras.CAM_FRONT.image"), bad
+    # msgpack carries bin: bytes pass as they are
+    assert PlanRequest.model_validate({"frames": [frame(cameras={"CAM_FRONT": camera(image=data)})]}).frames[0].cameras["CAM_FRONT"].image == data

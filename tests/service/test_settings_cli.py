@@ -26,7 +26,11 @@ def test_env_prefix(monkeypatch, tmp_path):
 
 @pytest.mark.parametrize(
     "changes",
-    [{"max_batch_size": 0}, {"max_queue_size": 2, "max_batch_size": 4}, {"graph_optimization": "max"}, {"port": 70000}, {"colour": 1}],
+    [
+        {"max_batch_size": 0}, {"max_queue_size": 2, "max_batch_size": 4}, {"graph_optimization": "max"}, {"port": 70000},
+        {"colour": 1}, {"max_header_bytes": 100}, {"header_timeout_s": 0}, {"min_body_rate_bytes_s": -1},
+        {"max_connections": 4, "max_connections_per_client": 8},
+    ],
 )
 def test_bad_settings(tmp_path, changes):
     with pytest.raises(ValidationError):
@@ -65,6 +69,27 @@ def test_serve_takes_its_settings_from_the_environment(monkeypatch, tmp_path):
     other = tmp_path / "other"
     s = settings_from_args(_serve_args("--model-dir", str(other), "--port", "9002"))  # flags override
     assert (s.model_dir, s.port, s.host) == (other, 9002, "0.0.0.0")
+
+
+def test_serve_wires_the_connection_bounds_into_uvicorn(tmp_path):
+    import uvicorn
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    from service.cli import uvicorn_options
+    from service.connections import GuardedConnection
+
+    settings = Settings(model_dir=tmp_path, max_header_bytes=8192, keep_alive_timeout_s=3.0, max_body_bytes=1000, max_inflight_bytes=1000)
+    options = uvicorn_options(settings)
+
+    async def app(scope, receive, send):  # uvicorn needs an app to build its config; none is called here
+        raise AssertionError("not served")
+
+    config = uvicorn.Config(app, **options)
+    config.load()
+    assert issubclass(config.http_protocol_class, H11Protocol) and config.http_protocol_class is not H11Protocol
+    assert (config.h11_max_incomplete_event_size, config.timeout_keep_alive, config.ws_max_size) == (8192, 3.0, 1000)
+    protocol = config.http_protocol_class(config=config, server_state=uvicorn.server.ServerState(), app_state={})
+    assert isinstance(protocol.conn, GuardedConnection) and protocol.conn.max_header_bytes == 8192
 
 
 def test_serve_without_a_model_names_both_ways_to_give_one(monkeypatch):

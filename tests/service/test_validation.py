@@ -165,3 +165,80 @@ def test_digest_is_the_content_of_the_frame():
         cam_change("CAM_A", post_tran=[0.0, 0.0, 0.0]),  # explicit zero differs from absent
     ]
     assert len({digest(f) for f in changed} | {base}) == len(changed) + 1
+
+
+def logged(pose: np.ndarray) -> dict:
+    from resworld.geometry import quaternion_wxyz
+
+    return {"translation": pose[:3, 3].tolist(), "rotation": quaternion_wxyz(pose[:3, :3]).tolist()}
+
+
+def yawed(degrees: float, x: float = 0.0) -> np.ndarray:
+    a = np.radians(degrees)
+    p = np.eye(4)
+    p[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    p[0, 3] = x
+    return p
+
+
+@pytest.mark.parametrize(
+    "record,field,what",
+    [
+        (logged(yawed(0.0, x=1e38)), "frames[0].can_bus_pose.translation", "within"),
+        (logged(yawed(0.0, x=-1e300)), "frames[0].can_bus_pose.translation", "within"),
+        (logged(yawed(0.0, x=5.01)), "frames[0].can_bus_pose.translation", "m from ego_to_global"),
+        (logged(yawed(5.1)), "frames[0].can_bus_pose.rotation", "degrees from ego_to_global"),
+        (logged(yawed(180.0)), "frames[0].can_bus_pose.rotation", "degrees from ego_to_global"),
+    ],
+)
+def test_can_bus_pose_in_range_and_near_the_pose(record, field, what):
+    with pytest.raises(InvalidInput) as info:
+        prepare(frame(can_bus_pose=record))
+    assert (info.value.code, info.value.field) == ("bad_pose", field)
+    assert what in info.value.message
+
+
+def test_can_bus_pose_within_the_tolerance_is_accepted():
+    for record in (logged(yawed(0.0, x=5.0)), logged(yawed(4.9)), logged(yawed(-4.9, x=-3.0))):
+        prepare(frame(can_bus_pose=record))
+    # the logged sign of the quaternion is kept: -q is the same rotation
+    record = logged(yawed(2.0))
+    record["rotation"] = [-v for v in record["rotation"]]
+    prepare(frame(can_bus_pose=record))
+
+
+@pytest.mark.parametrize(
+    "intrinsics,post_rot,post_tran",
+    [
+        ([[1e-300, 0, 6], [0, 10, 4], [0, 0, 1]], None, None),  # positive, yet no lens
+        ([[0.5, 0, 6], [0, 10, 4], [0, 0, 1]], None, None),  # under 0.05 x the longer side (12 px)
+        ([[700.0, 0, 6], [0, 10, 4], [0, 0, 1]], None, None),  # over 50 x 12 px on the input image
+        ([[10.0, 0, 6], [0, 10, 4], [0, 0, 1]], None, [30.0, 0.0, 0.0]),  # principal point 3 widths right of the image
+        ([[10.0, 0, 6], [0, 10, -9], [0, 0, 1]], None, None),  # principal point above the image by more than its height
+    ],
+)
+def test_intrinsics_are_checked_on_the_input_image(intrinsics, post_rot, post_tran):
+    changes = {"intrinsics": intrinsics}
+    if post_rot is not None:
+        changes["post_rot"] = post_rot
+    if post_tran is not None:
+        changes["post_tran"] = post_tran
+    with pytest.raises(InvalidInput) as info:
+        prepare(cam_change("CAM_A", **changes))
+    assert (info.value.code, info.value.field) == ("bad_intrinsics", "frames[0].cameras.CAM_A.intrinsics")
+
+
+def test_intrinsics_of_a_larger_original_are_fine_once_resized():
+    # 1000 px on the original, resized by 0.01: 10 px on the 12 x 8 input image
+    resized = [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 1]]
+    prepare(cam_change("CAM_A", intrinsics=[[1000.0, 0, 600], [0, 1000.0, 400], [0, 0, 1]], post_rot=resized))
+
+
+@pytest.mark.parametrize("det", [1e-9, 9.9e-5, 1.01e4])
+def test_post_rot_determinant_has_bounds(det):
+    s = det**0.5
+    f = cam_change("CAM_A", post_rot=[[s, 0, 0], [0, s, 0], [0, 0, 1]])  # checked before the intrinsics it scales
+    with pytest.raises(InvalidInput) as info:
+        prepare(f)
+    assert (info.value.code, info.value.field) == ("bad_augmentation", "frames[0].cameras.CAM_A.post_rot")
+    assert "det(post_rot)" in info.value.message
