@@ -19,12 +19,16 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
+# Two pytest-xdist workers, a test file each at a time: much of the suite waits on real
+# servers (replicas, nginx, redis, chromium) rather than on the CPU.
+TEST_WORKERS ?= 2
 test: venv system-deps
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
-test-all: venv
-	$(PY) -m pytest -q
+test-all: venv system-deps
+	$(VENV)/bin/lint-imports
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # Export the shipped weights once (again only when the weights or the code change).
 export: $(MODEL_DIR)/manifest.json

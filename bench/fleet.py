@@ -107,7 +107,7 @@ def model_frame_ms(model_dir: Path, repeats: int = 20) -> float:
 def store_writes(cfg: FleetBenchConfig, store_url: str, log=print) -> list[dict[str, Any]]:
     """Section 1: per (config, mode), write ms into Redis vs in-process, alternating rounds."""
     from bench.timing import Timing
-    from service.sessions import History
+    from service.sessions import History, Stamp
     from service.store import LocalHistoryStore, RedisHistoryStore
 
     rows = []  # a 2 Hz session keeps 3 frames at steady state: each commit adds one and drops one
@@ -123,14 +123,15 @@ def store_writes(cfg: FleetBenchConfig, store_url: str, log=print) -> list[dict[
                 for r in range(cfg.rounds):
                     for name in (("local", "redis") if r % 2 == 0 else ("redis", "local")):
                         store, sid = stores[name], f"s{r}"
-                        history, version = History(), 0
+                        history, stamp = History(), None
                         spent = 0.0
                         for e in entries[: cfg.writes_per_round]:
                             new = History(entries=(history.entries + (e,))[-3:], frames_seen=history.frames_seen + 1)
+                            next_stamp = Stamp.mint() if stamp is None else stamp.next()
                             start = time.perf_counter()
-                            version = await store.commit(sid, version, history, new)
+                            await store.commit(sid, stamp, history, new, next_stamp)
                             spent += time.perf_counter() - start
-                            history = new
+                            history, stamp = new, next_stamp
                         samples[name].append(spent / cfg.writes_per_round * 1e3)
                         await store.delete(sid)
                 await stores["redis"].close()

@@ -16,8 +16,9 @@ engine is attached, turns a list of validated frames into
    engine job, a finiteness check of every output; sessions run concurrently, so
    frames of different sessions share onnxruntime batches;
 4. **commit**: only when every frame succeeded, the results are built (once each),
-   remembered in the replay windows, written through to the history store and
-   swapped into the session table (within the byte budget); then watchers get them.
+   remembered in the replay windows, their bytes reserved in the budget (a 503
+   ``memory_budget`` comes before any store write), written through to the history
+   store and swapped into the session table; then watchers get them.
 
 Any error before step 4 leaves every session exactly as it was. The whole request
 runs against one deadline (``request_timeout_s`` from its arrival); each wait that
@@ -40,7 +41,7 @@ from resworld_runtime.manifest import Manifest
 from service.errors import Conflict, InvalidInput, NotFound, PayloadTooLarge, ServiceError, Timeout, Unavailable
 from service.limits import InflightGate
 from service.metrics import Metrics
-from service.replication import Replication, Source, StoreLabel
+from service.replication import Source, StoreLabel, connect
 from service.schemas import (
     COMMANDS,
     FrameBase,
@@ -56,7 +57,7 @@ from service.schemas import (
     SessionSummary,
     Timing,
 )
-from service.sessions import Admission, History, HistoryPolicy, Replay, SessionState, SessionStore, check_order
+from service.sessions import Admission, History, HistoryPolicy, Replay, SessionState, SessionStore, Stamp, check_order
 from service.settings import Settings
 from service.store import open_store
 from service.types import BatchStats, CachedFrame, PlanJob, PlanOutput
@@ -132,7 +133,7 @@ class PlanService:
             on_evict=lambda reason: self.metrics.evictions.labels(reason).inc(),
             on_drop=history_store.released,
         )
-        self.replication = Replication(
+        self.replication = connect(
             history_store, self.store, self.metrics, retry_max_s=settings.store_retry_max_s, retry_after_s=settings.retry_after_s
         )
         self.gate = InflightGate(
@@ -140,6 +141,7 @@ class PlanService:
             settings.max_inflight_bytes,
             retry_after_s=settings.retry_after_s,
             on_change=self._on_inflight,
+            max_receiving_per_client=settings.max_receiving_per_client,
         )
         self.engine: Engine | None = None
         self.status = "loading"
@@ -259,7 +261,7 @@ class PlanService:
         s = self.store.get(session_id)
         stored = await self.replication.newer(session_id, s)
         if stored is not None:
-            h, version, idle, expires, source = stored.history, stored.version, None, None, "store"
+            h, version, idle, expires, source = stored.history, stored.stamp.version, None, None, "store"
         elif s is not None:
             h, version, idle, expires = s.history, s.version, max(0.0, self.store.clock() - s.last_used), self.store.expires_in(s)
             source = "memory"
@@ -280,14 +282,20 @@ class PlanService:
         )
 
     async def delete_session(self, session_id: str) -> int:
-        """Drop a session here and in the store (any replica may be asked); returns the bytes freed here."""
-        freed, found = 0, False
-        if self.store.get(session_id) is not None:
-            freed, found = await self.store.delete(session_id, self.settings.request_timeout_s), True
-        found = await self.replication.delete(session_id) or found
-        if not found:
-            raise NotFound(f"no session {session_id!r}", "session_id", code="session_not_found")
-        return freed
+        """Drop a session in the store and here (any replica may be asked); returns the bytes freed here.
+
+        The store's half comes first, under the session's lock: when the store cannot be
+        reached the DELETE is a 503 ``store_unavailable`` and the hot copy stays as it was.
+        """
+        if self.store.get(session_id) is None:
+            if not await self.replication.delete(session_id, None):
+                raise NotFound(f"no session {session_id!r}", "session_id", code="session_not_found")
+            return 0
+
+        async def store_half(s: SessionState) -> None:
+            await self.replication.delete(session_id, None if s.stamp is None else s.stamp.lineage)
+
+        return await self.store.delete(session_id, self.settings.request_timeout_s, first=store_half)
 
     # ------------------------------------------------------------------ planning
 
@@ -450,14 +458,15 @@ class PlanService:
             for p in done[first:]:
                 history = history.with_replay(Replay(p.prepared.frame.timestamp, p.prepared.digest, results[p.index]), self.policy)
             updates[sid] = history
-        self.store.check_room(sessions, updates)  # 503 memory_budget before anything is written
-        versions: dict[str, int] = {}
-        for sid, history in updates.items():  # write-through, before the reply
-            versions[sid], label = await self.replication.write(sessions[sid], history)
-            if label != expected:  # the write found the store down: say so (the replay window keeps the first answer)
-                for p in planned[sid]:
-                    results[p.index] = _relabel(results[p.index], sources[sid], label)
-        self.store.commit(sessions, updates, versions)
+        # the room is held before anything is written (503 memory_budget here, never after a durable write)
+        with self.store.reserve(sessions, updates):
+            stamps: dict[str, Stamp] = {}
+            for sid, history in updates.items():  # write-through, before the reply
+                stamps[sid], label = await self.replication.write(sessions[sid], history)
+                if label != expected:  # the write found the store down: say so (the replay window keeps the first answer)
+                    for p in planned[sid]:
+                        results[p.index] = _relabel(results[p.index], sources[sid], label)
+            self.store.commit(sessions, updates, stamps, reserved=True)
         # never waits: a slow watcher drops its oldest frames
         self.watch.publish(
             [

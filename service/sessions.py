@@ -34,9 +34,10 @@ import contextlib
 import functools
 import hashlib
 import math
+import secrets
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, AsyncIterator, Callable, Iterable, Sequence
+from typing import Any, AsyncIterator, Awaitable, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -241,6 +242,30 @@ class History:
         return h.hexdigest()
 
 
+@dataclass(frozen=True, order=True)
+class Stamp:
+    """Which committed copy of a session a history is: its lineage and its version in it.
+
+    ``lineage`` is minted when a session is first committed (and again after a delete):
+    ``<birth time, ms, 13 digits>-<random>``, so lineages sort by birth. ``version``
+    counts the commits of the lineage: a copy that replicas and stores hold at a higher
+    version saw more commits. Survives a store that restarts or is restored: replicas
+    carry their copy's stamp and write it back with the copy.
+    """
+
+    lineage: str
+    version: int
+
+    @staticmethod
+    def mint(wall_s: float | None = None) -> "Stamp":
+        """The stamp of a session's first commit (version 1 of a new lineage)."""
+        born = int((time.time() if wall_s is None else wall_s) * 1000)
+        return Stamp(f"{born:013d}-{secrets.token_hex(4)}", 1)
+
+    def next(self) -> "Stamp":
+        return Stamp(self.lineage, self.version + 1)
+
+
 @dataclass(eq=False)
 class SessionState:
     """One session: its history, its lock (requests for it run one at a time), its clock."""
@@ -251,8 +276,13 @@ class SessionState:
     history: History = field(default_factory=History)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     users: int = 0  # requests holding or waiting for the lock; a session in use is never evicted
-    version: int = 0  # the history store's version this history is (0: never committed)
-    dirty: bool = False  # committed here while the shared store was unreachable: not in it yet
+    stamp: Stamp | None = None  # which committed copy this history is (None: never committed)
+    dirty: bool = False  # not known to be in the shared store (committed while it was down, or it lost the copy)
+
+    @property
+    def version(self) -> int:
+        """The copy's version in its lineage (0: never committed)."""
+        return 0 if self.stamp is None else self.stamp.version
 
     @property
     def nbytes(self) -> int:
@@ -296,6 +326,7 @@ class SessionStore:
         self.on_drop = on_drop
         self._sessions: dict[str, SessionState] = {}
         self._bytes = 0  # sum of the committed histories' nbytes
+        self._reserved = 0  # bytes held for commits under way (:meth:`reserve`)
         self._frame_bytes = 0  # the largest cached frame seen: what a new session needs first
         self._evicted: collections.OrderedDict[str, float] = collections.OrderedDict()  # budget evictions -> time
 
@@ -360,12 +391,12 @@ class SessionStore:
         the caller gets 503 ``memory_budget``.
         """
         budget = self.max_cached_bytes
-        if budget is None or self._bytes + need <= budget:
+        if budget is None or self._bytes + self._reserved + need <= budget:
             return
         idle = sorted(
             (s for sid, s in self._sessions.items() if s.users == 0 and sid not in protect), key=lambda s: s.last_used
         )
-        over, victims = self._bytes + need - budget, []
+        over, victims = self._bytes + self._reserved + need - budget, []
         for s in idle:
             if over <= 0:
                 break
@@ -419,7 +450,7 @@ class SessionStore:
             for sid, s in sessions.items():
                 current = self._sessions.get(sid)
                 if current is None:  # deleted while this request waited: start it afresh (it holds no bytes now)
-                    s.history, s.version, s.dirty = History(), 0, False
+                    s.history, s.stamp, s.dirty = History(), None, False
                     self._sessions[sid] = s
                 elif current is not s:
                     raise Timeout(f"session {sid!r} was replaced while this request waited; retry", code="session_busy")
@@ -436,34 +467,77 @@ class SessionStore:
                     if s.history.evicted:
                         self._evicted[s.session_id] = now  # still owed its ``evicted`` reason
 
+    def _growth(self, sessions: dict[str, SessionState], updates: dict[str, History]) -> int:
+        return sum(h.nbytes - sessions[sid].history.nbytes for sid, h in updates.items())
+
     def check_room(self, sessions: dict[str, SessionState], updates: dict[str, History]) -> None:
         """503 ``memory_budget`` unless ``updates`` fit the budget (evicting idle sessions if need be)."""
-        delta = sum(h.nbytes - sessions[sid].history.nbytes for sid, h in updates.items())
+        delta = self._growth(sessions, updates)
         if delta > 0:
             self._make_room(delta, protect=set(sessions))
 
+    @contextlib.contextmanager
+    def reserve(self, sessions: dict[str, SessionState], updates: dict[str, History]) -> Iterator[None]:
+        """Hold the bytes ``updates`` add while they are written elsewhere, then :meth:`commit` them with
+        ``reserved=True``.
+
+        The 503 ``memory_budget`` comes here, before any write: once a history is in the
+        shared store, the commit that follows cannot be refused for room that other
+        requests took meanwhile. The hold is released on the way out either way.
+        """
+        delta = max(0, self._growth(sessions, updates))
+        if delta:
+            self._make_room(delta, protect=set(sessions))
+        self._reserved += delta
+        try:
+            yield
+        finally:
+            self._reserved -= delta
+
     def commit(
-        self, sessions: dict[str, SessionState], updates: dict[str, History], versions: dict[str, int] | None = None
+        self,
+        sessions: dict[str, SessionState],
+        updates: dict[str, History],
+        stamps: dict[str, Stamp] | None = None,
+        reserved: bool = False,
     ) -> None:
         """Swap in a request's new histories (once, after every frame succeeded), within the budget.
 
         Raises 503 ``memory_budget`` (and changes nothing) when the new total does not fit
-        even after evicting every idle session that may go. ``versions``: the history
-        store's version of each new history.
+        even after evicting every idle session that may go; never with ``reserved`` (the
+        room was held by :meth:`reserve`). ``stamps``: which committed copy each new
+        history is (default: the next version of the session's lineage, or a new one).
         """
-        self.check_room(sessions, updates)
+        if not reserved:
+            self.check_room(sessions, updates)
         for sid, history in updates.items():
-            self.replace(sessions[sid], history, (versions or {}).get(sid, sessions[sid].version + 1))
+            s = sessions[sid]
+            stamp = (stamps or {}).get(sid) or (s.stamp.next() if s.stamp is not None else Stamp.mint())
+            self.replace(s, history, stamp)
             if history.entries:
                 self._frame_bytes = max(self._frame_bytes, history.entries[-1].nbytes)
 
-    def replace(self, s: SessionState, history: History, version: int) -> None:
-        """Set a session's history (a commit, or a newer one loaded from the history store)."""
+    def replace(self, s: SessionState, history: History, stamp: Stamp | None) -> None:
+        """Set a session's history (a commit, a copy loaded from the history store, or none: deleted elsewhere)."""
         self._bytes += history.nbytes - s.history.nbytes
-        s.history, s.version = history, version
+        s.history, s.stamp = history, stamp
 
-    async def delete(self, session_id: str, timeout_s: float) -> int:
-        """Remove a session (waiting for its in-flight request); returns the bytes freed."""
+    def discard(self, s: SessionState) -> None:
+        """Remove a session found deleted elsewhere (its lock held by the caller)."""
+        if self._sessions.get(s.session_id) is s:
+            del self._sessions[s.session_id]
+            self._bytes -= s.nbytes
+            if self.on_drop is not None:
+                self.on_drop(s.session_id)
+
+    async def delete(
+        self, session_id: str, timeout_s: float, first: Callable[[SessionState], Awaitable[object]] | None = None
+    ) -> int:
+        """Remove a session (waiting for its in-flight request); returns the bytes freed.
+
+        ``first`` runs with the session's lock held before it is removed (the shared
+        store's half of a delete); when it raises, the session stays as it was.
+        """
         s = self.get(session_id)
         if s is None:
             raise NotFound(f"no session {session_id!r}", "session_id", code="session_not_found")
@@ -471,6 +545,8 @@ class SessionStore:
         try:
             async with asyncio.timeout(timeout_s):
                 async with s.lock:
+                    if first is not None:
+                        await first(s)
                     if self._sessions.get(session_id) is s:
                         del self._sessions[session_id]
                         self._bytes -= s.nbytes
@@ -490,6 +566,7 @@ __all__ = [
     "Replay",
     "SessionState",
     "SessionStore",
+    "Stamp",
     "check_order",
     "select_history",
 ]

@@ -3,11 +3,13 @@
 One small interface, :class:`HistoryStore`, with two implementations picked by
 configuration (``store_url``): :class:`LocalHistoryStore` (the default: the process's
 own memory, nothing else to run) and :class:`RedisHistoryStore` (``redis://...``, also
-Valkey). The planner is unaware which it has: it asks for a session's **version** (a
-counter bumped by every commit), loads the stored history when its hot copy is missing
-or behind, and commits each request's new history **before it replies**
-(write-through), against the version it started from, so that of two replicas racing on
-one session exactly one commits a step (:class:`StoreConflict`).
+Valkey). A store answers three questions and takes two writes: which copy of a
+session it holds (:meth:`HistoryStore.head`: the copy's :class:`service.sessions.Stamp`,
+and the tombstone of a deleted one), the history of that copy, a commit of a new copy
+against the one the writer read (so that of two replicas racing on one session exactly
+one commits a step: :class:`StoreConflict`), and a delete that leaves a tombstone.
+What a replica makes of the answers (adopt, keep, repair, drop) is
+:mod:`service.replication`'s conflict policy.
 
 What a store holds per session is what the replica caches (``docs/deploy.md``,
 "Store layout"): every cached frame as the engine's own lossless blob
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from service.types import CachedFrame
-from service.sessions import History, Replay
+from service.sessions import History, Replay, Stamp
 
 
 class StoreError(Exception):
@@ -35,10 +37,10 @@ class StoreError(Exception):
 
 
 class StoreConflict(Exception):
-    """Another writer committed this session since ``expected`` version; its version is ``current``."""
+    """The store does not hold the copy ``expected`` the writer read (another writer came first); it holds ``current``."""
 
-    def __init__(self, session_id: str, expected: int, current: int):
-        super().__init__(f"session {session_id!r} is at version {current}, not {expected}")
+    def __init__(self, session_id: str, expected: Stamp | None, current: Stamp | None):
+        super().__init__(f"session {session_id!r} is at {current}, not {expected}")
         self.session_id, self.expected, self.current = session_id, expected, current
 
 
@@ -47,7 +49,20 @@ class Stored:
     """A session as a store holds it."""
 
     history: History
-    version: int
+    stamp: Stamp
+
+
+@dataclass(frozen=True)
+class Head:
+    """What a store says about a session without loading it.
+
+    ``stamp``: the copy it holds (None: none). ``tombstone``: the newest lineage a
+    ``DELETE`` removed within the last session TTL (None: no deletion known); a copy of
+    that lineage or an older one was deleted, not lost.
+    """
+
+    stamp: Stamp | None
+    tombstone: str | None = None
 
 
 class HistoryStore(abc.ABC):
@@ -62,25 +77,27 @@ class HistoryStore(abc.ABC):
     shared: bool
 
     @abc.abstractmethod
-    async def version(self, session_id: str) -> int | None:
-        """The session's committed version, None when the store has no such session."""
+    async def head(self, session_id: str) -> Head:
+        """Which copy of the session the store holds, and the tombstone of a deleted one (one round trip)."""
 
     @abc.abstractmethod
     async def load(self, session_id: str) -> Stored | None:
-        """The session's history and version, None when absent."""
+        """The session's history and stamp, None when absent."""
 
     @abc.abstractmethod
-    async def commit(self, session_id: str, expected: int | None, old: History, new: History) -> int:
-        """Replace ``old`` (what the caller read at version ``expected``) by ``new``; returns the new version.
+    async def commit(self, session_id: str, expected: Stamp | None, old: History, new: History, stamp: Stamp) -> None:
+        """Replace the copy ``expected`` (None: no copy) by ``new``, stamped ``stamp``.
 
-        ``expected=None`` writes unconditionally (a replica putting back what it committed
-        while the store was down). Raises :class:`StoreConflict` when the stored version
-        is not ``expected``, and changes nothing then.
+        ``old`` is the history the caller read at ``expected`` (frames it shares with
+        ``new`` are not sent again); pass ``History()`` to send every frame (a replica
+        putting its whole copy back). Raises :class:`StoreConflict` when the store does
+        not hold ``expected``, and changes nothing then.
         """
 
     @abc.abstractmethod
-    async def delete(self, session_id: str) -> bool:
-        """Drop the session; True when there was one."""
+    async def delete(self, session_id: str, lineage: str | None = None) -> bool:
+        """Drop the session and leave a tombstone (session TTL) naming the newest lineage deleted:
+        the stored copy's, or ``lineage`` (the caller's copy) when newer. True when the store had a copy."""
 
     def released(self, session_id: str) -> None:
         """This process dropped its hot copy (evicted or deleted). An unshared store drops the
@@ -88,6 +105,10 @@ class HistoryStore(abc.ABC):
 
     async def ping(self) -> None:
         """Raise :class:`StoreError` unless the store answers."""
+
+    async def epoch(self) -> str:
+        """The store's epoch: an id written at its first use, so a store that restarted empty has a new one."""
+        return "local"
 
     async def close(self) -> None:
         """Release connections."""
@@ -102,58 +123,63 @@ class LocalHistoryStore(HistoryStore):
 
     def __init__(self) -> None:
         self._sessions: dict[str, Stored] = {}
+        self._tombstones: dict[str, str] = {}  # no TTL: a process's own memory never outlives its sessions much
 
     def __len__(self) -> int:
         return len(self._sessions)
 
-    async def version(self, session_id: str) -> int | None:
+    async def head(self, session_id: str) -> Head:
         stored = self._sessions.get(session_id)
-        return None if stored is None else stored.version
+        return Head(None if stored is None else stored.stamp, self._tombstones.get(session_id))
 
     async def load(self, session_id: str) -> Stored | None:
         return self._sessions.get(session_id)
 
-    async def commit(self, session_id: str, expected: int | None, old: History, new: History) -> int:
+    async def commit(self, session_id: str, expected: Stamp | None, old: History, new: History, stamp: Stamp) -> None:
         current = self._sessions.get(session_id)
-        version = 0 if current is None else current.version
-        if expected is not None and version != expected:
-            raise StoreConflict(session_id, expected, version)
-        self._sessions[session_id] = Stored(new, version + 1)
-        return version + 1
+        if (None if current is None else current.stamp) != expected:
+            raise StoreConflict(session_id, expected, None if current is None else current.stamp)
+        self._sessions[session_id] = Stored(new, stamp)
 
-    async def delete(self, session_id: str) -> bool:
-        return self._sessions.pop(session_id, None) is not None
+    async def delete(self, session_id: str, lineage: str | None = None) -> bool:
+        stored = self._sessions.pop(session_id, None)
+        gone = max((x for x in (lineage, stored and stored.stamp.lineage, self._tombstones.get(session_id)) if x), default=None)
+        if gone is not None:
+            self._tombstones[session_id] = gone
+        return stored is not None
 
     def released(self, session_id: str) -> None:
         self._sessions.pop(session_id, None)
+        self._tombstones.pop(session_id, None)
 
 
 # ----------------------------------------------------------------------------- Redis / Valkey
 
 # One commit is one round trip: a pipeline of plain SETs of the new frames' blobs (each
 # under a key with a fresh token, so a writer that loses never overwrites anything a
-# reader can see) and this script, which runs alone on the server: check the version,
-# keep or delete the stored frames, refresh the TTLs, replace the metadata; on a lost
-# race it deletes the blobs just written. Blobs go through SET, not through the
-# script's arguments: copying a 256 KiB argument into Lua and out again cost 0.8 ms.
-# KEYS: meta, then the new blobs' keys. ARGV: expected version (-1: unconditional),
-# ttl ms, the frames as JSON [[timestamp, new key or ""], ...] (oldest first), then the
-# metadata as field, value pairs.
+# reader can see) and this script, which runs alone on the server: check that the
+# stored copy is the one the writer read (lineage and version; none at all: ''), keep
+# or delete the stored frames, refresh the TTLs, replace the metadata; on a lost race
+# it deletes the blobs just written. Blobs go through SET, not through the script's
+# arguments: copying a 256 KiB argument into Lua and out again cost 0.8 ms.
+# KEYS: meta, then the new blobs' keys. ARGV: expected lineage ('' for no copy),
+# expected version, ttl ms, the frames as JSON [[timestamp, new key or ""], ...] (oldest
+# first), the new lineage, the new version, then the metadata as field, value pairs.
 _COMMIT = """
-local current = tonumber(redis.call('HGET', KEYS[1], 'version') or '0')
-local expected = tonumber(ARGV[1])
-if expected >= 0 and current ~= expected then
+local current = redis.call('HMGET', KEYS[1], 'lineage', 'version')
+local lineage, version = current[1] or '', tonumber(current[2] or '0')
+if lineage ~= ARGV[1] or (lineage ~= '' and version ~= tonumber(ARGV[2])) then
   for i = 2, #KEYS do redis.call('DEL', KEYS[i]) end
-  return {0, current}
+  return {0, lineage, version}
 end
-local ttl = tonumber(ARGV[2])
+local ttl = tonumber(ARGV[3])
 local old = {}
 local stored = redis.call('HGET', KEYS[1], 'frames')
 if stored then
   for _, f in ipairs(cjson.decode(stored)) do old[f[1]] = f[2] end
 end
 local frames, keep = {}, {}
-for i, f in ipairs(cjson.decode(ARGV[3])) do
+for i, f in ipairs(cjson.decode(ARGV[4])) do
   local key = f[2]
   if key == '' then key = old[f[1]] end
   if not key then return redis.error_reply('the stored history lacks frame ' .. f[1]) end
@@ -165,10 +191,29 @@ for _, key in pairs(old) do
   if not keep[key] then redis.call('DEL', key) end
 end
 redis.call('DEL', KEYS[1])
-for at = 4, #ARGV - 1, 2 do redis.call('HSET', KEYS[1], ARGV[at], ARGV[at + 1]) end
-redis.call('HSET', KEYS[1], 'frames', cjson.encode(frames), 'version', current + 1)
+for at = 7, #ARGV - 1, 2 do redis.call('HSET', KEYS[1], ARGV[at], ARGV[at + 1]) end
+redis.call('HSET', KEYS[1], 'frames', cjson.encode(frames), 'lineage', ARGV[5], 'version', ARGV[6])
 redis.call('PEXPIRE', KEYS[1], ttl)
-return {1, current + 1}
+return {1, ARGV[5], tonumber(ARGV[6])}
+"""
+
+# A delete: the metadata and every frame it lists go; the tombstone (KEYS[2]) keeps the
+# newest lineage ever deleted (stored copy's, the caller's ARGV[1], an earlier
+# tombstone's), for one session TTL (ARGV[2] ms): long enough for every replica's hot
+# copy of it to be used (and dropped) or to expire. Lineages sort by their birth time.
+_DELETE = """
+local lineage = redis.call('HGET', KEYS[1], 'lineage') or ''
+local stored = redis.call('HGET', KEYS[1], 'frames')
+if stored then
+  for _, f in ipairs(cjson.decode(stored)) do redis.call('DEL', f[2]) end
+end
+local removed = redis.call('DEL', KEYS[1])
+local gone = ARGV[1]
+if lineage > gone then gone = lineage end
+local prior = redis.call('GET', KEYS[2]) or ''
+if prior > gone then gone = prior end
+if gone ~= '' then redis.call('SET', KEYS[2], gone, 'PX', tonumber(ARGV[2])) end
+return removed
 """
 
 
@@ -218,10 +263,11 @@ class RedisHistoryStore(HistoryStore):
     loop iterations), through the blocking one 0.17 ms, measured side by side on
     loopback; the difference is 3 % of a tiny frame, more than half the write-through budget.
 
-    Keys: ``resworld:<model hash>:{<session id>}:meta`` (a hash: version, counters, the
-    cached frames' timestamps and keys, dropped counts, the replay window) and
-    ``...:f:<timestamp>:<token>`` (one frame's blob). Every key has the session TTL,
-    refreshed by each commit, so the store forgets idle sessions by itself.
+    Keys: ``resworld:<model hash>:{<session id>}:meta`` (a hash: lineage, version,
+    counters, the cached frames' timestamps and keys, dropped counts, the replay window),
+    ``...:f:<timestamp>:<token>`` (one frame's blob) and ``...:deleted`` (the tombstone: the
+    newest lineage a ``DELETE`` removed). Every key has the session TTL, refreshed by
+    each commit, so the store forgets idle sessions by itself.
 
     Args:
         url: ``redis://`` or ``rediss://`` URL.
@@ -243,7 +289,7 @@ class RedisHistoryStore(HistoryStore):
         self._client = redis.Redis.from_url(
             url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s, retry_on_timeout=False, health_check_interval=0
         )
-        self._commit_sha: str | None = None  # loaded on first use (a store that is down must not fail start-up)
+        self._sha: dict[str, str] = {}  # script -> sha, loaded on first use (a store that is down must not fail start-up)
 
     def _key(self, session_id: str) -> str:
         # {session id} is a Redis Cluster hash tag: all of a session's keys share one slot
@@ -258,51 +304,78 @@ class RedisHistoryStore(HistoryStore):
     async def ping(self) -> None:
         await self._call("ping", self._client.ping)
 
-    async def version(self, session_id: str) -> int | None:
-        value = await self._call("read", self._client.hget, self._key(session_id) + ":meta", "version")
-        return None if value is None else int(value)
+    async def epoch(self) -> str:
+        return (await self._call("read", self._run_epoch)).decode()
+
+    def _run_epoch(self) -> bytes:
+        """One round trip (worker thread): the epoch key set if absent (the first replica's token wins), then read."""
+        pipe = self._client.pipeline(transaction=False)
+        pipe.set(self.prefix + ":epoch", secrets.token_hex(8), nx=True)
+        pipe.get(self.prefix + ":epoch")
+        return pipe.execute()[1]
+
+    async def head(self, session_id: str) -> Head:
+        key = self._key(session_id)
+        lineage, version, tombstone = await self._call("read", self._run_head, key)
+        stamp = None if lineage is None or version is None else Stamp(lineage.decode(), int(version))
+        return Head(stamp, None if tombstone is None else tombstone.decode())
+
+    def _run_head(self, key: str) -> list[Any]:
+        """One round trip (worker thread): the copy's lineage and version, and the tombstone."""
+        pipe = self._client.pipeline(transaction=False)
+        pipe.hmget(key + ":meta", "lineage", "version")
+        pipe.get(key + ":deleted")
+        (lineage, version), tombstone = pipe.execute()
+        return [lineage, version, tombstone]
 
     async def load(self, session_id: str) -> Stored | None:
         key = self._key(session_id)
         raw = await self._call("read", self._client.hgetall, key + ":meta")
-        if not raw:
+        if not raw or b"lineage" not in raw:
             return None
         meta = {k.decode(): v.decode() for k, v in raw.items()}
         keys = [k for _, k in stored_frames(meta)]
         blobs = await self._call("read", self._client.mget, keys) if keys else []
-        return Stored(decode_history(meta, blobs), int(meta["version"]))
+        return Stored(decode_history(meta, blobs), Stamp(meta["lineage"], int(meta["version"])))
 
-    async def commit(self, session_id: str, expected: int | None, old: History, new: History) -> int:
+    async def commit(self, session_id: str, expected: Stamp | None, old: History, new: History, stamp: Stamp) -> None:
         key = self._key(session_id)
         before = {e.timestamp for e in old.entries} if expected is not None else set()
         token = secrets.token_hex(4)
         fresh = {e.timestamp: (frame_key(key, e.timestamp, token), e) for e in new.entries if e.timestamp not in before}
         frames = [[repr(e.timestamp), fresh[e.timestamp][0] if e.timestamp in fresh else ""] for e in new.entries]
-        args: list[Any] = [-1 if expected is None else expected, self.ttl_ms, json.dumps(frames)]
+        args: list[Any] = [
+            "" if expected is None else expected.lineage,
+            0 if expected is None else expected.version,
+            self.ttl_ms,
+            json.dumps(frames),
+            stamp.lineage,
+            stamp.version,
+        ]
         for field, value in encode_meta(new).items():
             args += [field, value]
         keys = [key + ":meta", *(k for k, _ in fresh.values())]
         blobs = [(k, e.to_bytes()) for k, e in fresh.values()]
-        ok, version = await self._call("commit", self._run_commit, blobs, keys, args)
+        ok, lineage, version = await self._call("commit", self._run_script, _COMMIT, blobs, keys, args)
         if not ok:
-            raise StoreConflict(session_id, -1 if expected is None else expected, int(version))
-        return int(version)
+            current = Stamp(lineage.decode(), int(version)) if lineage else None
+            raise StoreConflict(session_id, expected, current)
 
-    def _run_commit(self, blobs: list[tuple[str, bytes]], keys: list[str], args: list[Any]) -> list[int]:
-        """One round trip (worker thread): the blobs' SETs and the commit script in one pipeline."""
+    def _run_script(self, script: str, blobs: list[tuple[str, bytes]], keys: list[str], args: list[Any]) -> Any:
+        """One round trip (worker thread): the blobs' SETs and ``script`` in one pipeline."""
         import redis
 
         for attempt in (0, 1):
-            if self._commit_sha is None:
-                self._commit_sha = self._client.script_load(_COMMIT)
+            if script not in self._sha:
+                self._sha[script] = self._client.script_load(script)
             pipe = self._client.pipeline(transaction=False)
             for k, blob in blobs:
                 pipe.set(k, blob, px=self.ttl_ms)
-            pipe.execute_command("EVALSHA", self._commit_sha, len(keys), *keys, *args)
+            pipe.execute_command("EVALSHA", self._sha[script], len(keys), *keys, *args)
             results = pipe.execute(raise_on_error=False)
             outcome = results[-1]
             if isinstance(outcome, redis.exceptions.NoScriptError) and attempt == 0:
-                self._commit_sha = None  # the store restarted (scripts are not persisted): load it again
+                self._sha.pop(script)  # the store restarted (scripts are not persisted): load it again
                 continue
             for r in results:
                 if isinstance(r, Exception):
@@ -310,11 +383,10 @@ class RedisHistoryStore(HistoryStore):
             return outcome
         raise AssertionError("unreachable")
 
-    async def delete(self, session_id: str) -> bool:
+    async def delete(self, session_id: str, lineage: str | None = None) -> bool:
         key = self._key(session_id)
-        raw = await self._call("read", self._client.hget, key + ":meta", "frames")
-        keys = [k for _, k in stored_frames({"frames": raw.decode()})] if raw else []
-        removed = await self._call("delete", self._client.delete, key + ":meta", *keys)
+        keys = [key + ":meta", key + ":deleted"]
+        removed = await self._call("delete", self._run_script, _DELETE, [], keys, [lineage or "", self.ttl_ms])
         return bool(removed)
 
     async def close(self) -> None:
@@ -359,6 +431,7 @@ class StoreHealth:
 
 
 __all__ = [
+    "Head",
     "HistoryStore",
     "LocalHistoryStore",
     "RedisHistoryStore",

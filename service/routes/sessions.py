@@ -35,7 +35,9 @@ def sessions_router(auth: list[Any]) -> APIRouter:
         dependencies=auth,
     )
     async def delete_session(request: Request, session_id: SessionPath) -> DeletedSession:
-        """Drop a session and its cached history (here and in the shared history store)."""
+        """Drop a session and its cached history, in the shared history store first (a tombstone there
+        tells every replica), then here; 503 ``store_unavailable`` with the store unreachable, and then
+        nothing is dropped."""
         freed = await plan_service(request).delete_session(session_id)
         return DeletedSession(session_id=session_id, deleted=True, freed_bytes=freed)
 

@@ -4,6 +4,8 @@
   first one loads the session from the store, and every plan equals the offline model;
 * the store killed and restarted mid-stream: no 5xx, replies say ``degraded`` while it
   is away, and the session is written back once it returns;
+* the store emptied (FLUSHALL) and restored from an older RDB snapshot under an idle
+  session: no reset, no rollback, the replica writes its newer copy back;
 * the same frame sent to both replicas at once: exactly one commits;
 * sessions spread over the replicas and stay put.
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import time
 
 import httpx
@@ -200,6 +203,54 @@ def test_store_restart_mid_stream_degrades_then_writes_back(warp_model, warp_ref
             info = httpx.get(other.server.url + "/v1/sessions/s-restart", params={"digest": "true"}, timeout=30).json()
             mine = client.get("/v1/sessions/s-restart", params={"digest": "true"}, headers={"X-Session-Id": "s-restart"}).json()
             assert info["source"] == "store" and info["digest"] == mine["digest"]
+    finally:
+        f.__exit__(None, None, None)
+        store.__exit__(None, None, None)
+
+
+def test_a_store_emptied_or_restored_older_loses_nothing(warp_model, warp_references, tmp_path):
+    ref = warp_references["12hz"]
+    cams = warp_model.cameras
+    store = RedisProcess(tmp_path / "store").__enter__()
+    cli = lambda *args: subprocess.run(["redis-cli", "-p", str(store.port), *args], capture_output=True, text=True, check=True)  # noqa: E731
+    f = start_fleet(warp_model.model_dir, store_url=store.url)
+    sid, headers = "s-lossy", {"X-Session-Id": "s-lossy"}
+    try:
+        with httpx.Client(base_url=f.router.url, timeout=120) as client:
+            results = []
+            for i, frame in enumerate(ref.frames):
+                if i == 5:  # idle while the store restarts empty
+                    cli("FLUSHALL")
+                if i == 8:  # a snapshot on disk: frames 0..7, version 8
+                    cli("SAVE")
+                if i == 11:  # the store dies and comes back from that snapshot, three commits behind
+                    store.process.kill()
+                    store.process.wait(10)
+                    store.__enter__()  # the same port and directory: redis-server loads dump.rdb
+                    assert cli("HGET", f"resworld:{warp_model.manifest.model_hash}:{{{sid}}}:meta", "version").stdout.strip() == "8"
+                    # a sweep that fell into the restart backs its replica off: wait until both use the store again
+                    deadline = time.monotonic() + 60
+                    while any(httpx.get(rep.server.url + "/readyz", timeout=5).json()["detail"] for rep in f.replicas):
+                        assert time.monotonic() < deadline, "a replica never noticed the store was back"
+                        time.sleep(0.05)
+                    assert client.get(f"/v1/sessions/{sid}", headers=headers).json()["version"] == 11  # the owner's copy
+                r = post(client, {"frames": [frame_json(frame, cams, session_id=sid)], "all_modes": True}, sid, retries=0)
+                assert r.status_code == 200, r.text
+                result = r.json()["results"][0]
+                results.append(result)
+                if i in ref.compare:
+                    assert_matches_offline(result, ref, i)
+            assert [res["history"]["reset"] for res in results] == [True] + [False] * (len(ref.frames) - 1)
+            assert [res["history"]["source"] for res in results] == ["none"] + ["memory"] * (len(ref.frames) - 1)
+            # "degraded" only where a replica's first command after the restart met a connection the kill broke
+            assert {res["history"]["store"] for res in results[:11]} == {"written"} and results[-1]["history"]["store"] == "written"
+            # the store holds the whole session again, at the owner's version: another replica takes it over exactly
+            owner = r.headers["x-replica-id"]
+            other = [rep for rep in f.replicas if rep.id != owner][0]
+            theirs = httpx.get(other.server.url + f"/v1/sessions/{sid}", params={"digest": "true"}, timeout=30).json()
+            mine = client.get(f"/v1/sessions/{sid}", params={"digest": "true"}, headers=headers).json()
+            assert theirs["source"] == "store" and theirs["digest"] == mine["digest"]
+            assert theirs["version"] == mine["version"] == theirs["frames_seen"] == len(ref.frames)
     finally:
         f.__exit__(None, None, None)
         store.__exit__(None, None, None)
