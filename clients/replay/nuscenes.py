@@ -1,29 +1,11 @@
 """Replay one nuScenes scene through the service and score it against the logged drive.
 
-Per keyframe (sample), following the released test pipeline (reference section 3):
-
-* six cameras (the model's order), each image resized by ``W_net / W_img`` (PIL
-  bicubic) and cropped to its bottom ``H_net`` rows; ``post_rot = diag(s, s, 1)``,
-  ``post_tran = (0, -top, 0)``; intrinsics are the raw ``camera_intrinsic``; the
-  pixels travel losslessly by default (PNG; ``raw`` also exact, ``jpeg`` q95 is not:
-  ``docs/clients.md`` gives its measured error);
-* ``ego_to_global`` is the ego pose at the first camera's (CAM_FRONT_LEFT) timestamp,
-  the released code's key-ego; each camera's ``cam_to_ego`` is
-  ``inv(E_key) @ E_cam @ sensor_to_ego`` (its own ego pose at its own timestamp), so
-  the service rebuilds the released ``sensor2keyego`` exactly;
-* the CAN-bus vector describes the LIDAR_TOP keyframe's ego pose, sent as logged
-  (``can_bus_pose``: translation and the quaternion with its sign), as the released
-  dataset builds it; ego status (accel, rotation rate, velocity) from
-  ``can_bus/<scene>_pose.json`` if present (the first message after the sample time,
-  as the released converter);
-* the command follows the released converter: the final GT position (6 samples
-  ahead, held at the last sample past the scene end) of the **LiDAR sensor origin**
-  in the current LiDAR axes, thresholded at +-2 m (:func:`lidar_command`); a tree
-  without a LIDAR_TOP keyframe falls back to the ego-origin rule
-  (:func:`resworld.geometry.command_from_future`);
-* the ground truth is the next 6 samples' ego positions (ego pose at the sample's
-  LIDAR_TOP time) in the current sample's planning frame (x right, y forward, ego
-  origin, ``resworld.geometry``), as per-step offsets (zero past the scene end).
+Each keyframe's inputs (cameras resized and cropped as the released test pipeline
+does, the key-ego pose, the logged CAN-bus pose and ego status, the released command
+rule, the logged future) come from :func:`resworld_data.nuscenes.keyframe_inputs`,
+whose module describes them; here they become request frames. The pixels travel
+losslessly by default (PNG; ``raw`` also exact, ``jpeg`` q95 is not: ``docs/clients.md``
+gives its measured error).
 
 L2 follows the metric (reference section 8.3, VAD "AVG" style): the mean of the
 per-step distances up to 1, 2 and 3 s, over samples with all 6 future steps.

@@ -64,17 +64,25 @@ async def _refuse(websocket: WebSocket, service: PlanService, error: ServiceErro
         await websocket.close(code=close_code)
 
 
+async def _accept(websocket: WebSocket, session_id: str, key: str | None) -> PlanService | None:
+    """Accept the socket, then close it with the policy code if the session id or key is refused."""
+    service: PlanService = websocket.app.state.service
+    await websocket.accept()
+    refused = _refusal(websocket, session_id, key)
+    if refused is not None:
+        await _refuse(websocket, service, refused, CLOSE_POLICY)
+        return None
+    return service
+
+
 async def _stream(websocket: WebSocket, session_id: str, key: str | None, max_bytes: int) -> None:
     """One frame per message (JSON text or msgpack binary), one reply per frame, in order.
 
     A bad message gets an error envelope and the stream goes on; the reply uses the
     message's encoding.
     """
-    service: PlanService = websocket.app.state.service
-    await websocket.accept()
-    refused = _refusal(websocket, session_id, key)
-    if refused is not None:
-        await _refuse(websocket, service, refused, CLOSE_POLICY)
+    service = await _accept(websocket, session_id, key)
+    if service is None:
         return
     while True:
         try:
@@ -119,11 +127,8 @@ async def _stream(websocket: WebSocket, session_id: str, key: str | None, max_by
 
 async def _watch(websocket: WebSocket, session_id: str, key: str | None) -> None:
     """Push every committed frame of ``session_id`` (:mod:`service.watch`); client messages are ignored."""
-    service: PlanService = websocket.app.state.service
-    await websocket.accept()
-    refused = _refusal(websocket, session_id, key)
-    if refused is not None:
-        await _refuse(websocket, service, refused, CLOSE_POLICY)
+    service = await _accept(websocket, session_id, key)
+    if service is None:
         return
     try:
         watcher = service.watch.open(session_id)

@@ -87,6 +87,14 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+def _accepts(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    except OSError:
+        return False
+    return True
+
+
 LAUNCHER = """
 import json, sys, time
 from pathlib import Path
@@ -117,12 +125,13 @@ def test_children_die_with_a_killed_launcher(kind, warp_model, tmp_path):
         assert _alive(child["pid"])
         launcher.send_signal(signal.SIGKILL)
         launcher.wait(30)
+        # a multithreaded process's leader turns zombie before its last thread has exited
+        # and closed the files they share: wait for the port to close as well
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and _alive(child["pid"]):
+        while time.monotonic() < deadline and (_alive(child["pid"]) or _accepts(child["port"])):
             time.sleep(0.1)
         assert not _alive(child["pid"]), f"the {kind} outlived its killed launcher"
-        with pytest.raises(OSError):
-            socket.create_connection(("127.0.0.1", child["port"]), timeout=5).close()
+        assert not _accepts(child["port"]), f"the {kind}'s port {child['port']} still accepts connections"
     finally:
         launcher.kill()
         launcher.wait(30)

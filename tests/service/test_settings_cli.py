@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import subprocess
 import sys
 
@@ -88,7 +89,11 @@ def test_serve_wires_the_connection_bounds_into_uvicorn(tmp_path):
     config.load()
     assert issubclass(config.http_protocol_class, H11Protocol) and config.http_protocol_class is not H11Protocol
     assert (config.h11_max_incomplete_event_size, config.timeout_keep_alive, config.ws_max_size) == (8192, 3.0, 1000)
-    protocol = config.http_protocol_class(config=config, server_state=uvicorn.server.ServerState(), app_state={})
+    loop = asyncio.new_event_loop()  # the protocol binds to a loop; a test worker may have none current
+    try:
+        protocol = config.http_protocol_class(config=config, server_state=uvicorn.server.ServerState(), app_state={}, _loop=loop)
+    finally:
+        loop.close()
     assert isinstance(protocol.conn, GuardedConnection) and protocol.conn.max_header_bytes == 8192
 
 
