@@ -34,7 +34,7 @@ from .frames import (
     to_plan_frame,
     to_stream_frame,
 )
-from .stream import AsyncSessionStream, SessionStream, decode_reply, encode_message, websocket_url
+from .stream import NO_RECONNECT, AsyncSessionStream, ReconnectPolicy, SessionStream, decode_reply, encode_message, websocket_url
 from .wire import ENCODINGS, NO_RETRY, APIError, ResWorldError, RetryPolicy, encode, parse_retry_after
 
 __all__ = [
@@ -50,11 +50,13 @@ __all__ = [
     "HealthStatus",
     "IMAGE_FORMATS",
     "ModelInfo",
+    "NO_RECONNECT",
     "NO_RETRY",
     "PlanFrame",
     "PlanRequest",
     "PlanResponse",
     "RawPixels",
+    "ReconnectPolicy",
     "ReadyStatus",
     "ResWorldClient",
     "ResWorldError",

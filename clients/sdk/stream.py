@@ -10,6 +10,13 @@ as an error envelope, raised here as :class:`clients.sdk.wire.APIError`
         result = s.send(frame)
     async with aclient.stream("car-1") as s:   # async
         result = await s.send(frame)
+
+The blocking stream survives the loss of its replica: a connection that drops without
+a close frame (the replica died behind a router) or that the service closes with
+1011/1012/1013 is opened again (:class:`ReconnectPolicy`), and every frame whose reply
+had not arrived is sent again, in order. A re-sent frame the service had committed is
+answered as an idempotent replay, one it had not is planned afresh from the shared
+history, so the caller still sees exactly one reply per frame, in order.
 """
 
 from __future__ import annotations
@@ -17,6 +24,10 @@ from __future__ import annotations
 import asyncio
 import inspect
 import json
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -27,6 +38,38 @@ from .frames import to_stream_frame
 from .wire import APIError, ResWorldError, check_encoding, encode, error_from_payload
 
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+# close codes after which the same stream may go on elsewhere: internal error, service restart, try again later
+RETRYABLE_CLOSE_CODES = frozenset({1011, 1012, 1013})
+
+
+@dataclass(frozen=True)
+class ReconnectPolicy:
+    """How a :class:`SessionStream` opens its websocket again after losing it.
+
+    Attempt ``n`` (0-based) waits ``min(backoff_s * 2**(n - 1), max_wait_s)`` first
+    (attempt 0 none: a router sends it to a live replica at once); after
+    ``max_attempts`` failed opens, or once ``max_total_s`` has passed since the
+    connection was lost, the last error is raised. ``max_attempts=0`` disables it.
+    """
+
+    max_attempts: int = 5
+    backoff_s: float = 0.25
+    max_wait_s: float = 5.0
+    max_total_s: float = 30.0
+
+    def wait_s(self, attempt: int) -> float:
+        return 0.0 if attempt == 0 else min(self.backoff_s * 2 ** (attempt - 1), self.max_wait_s)
+
+
+NO_RECONNECT = ReconnectPolicy(max_attempts=0)
+
+
+def is_retryable_close(closed: Exception) -> bool:
+    """A lost connection (no close frame either way) or a close the service means as "go on elsewhere"."""
+    rcvd, sent = getattr(closed, "rcvd", None), getattr(closed, "sent", None)
+    if rcvd is None:
+        return sent is None  # the peer vanished; a close we started ourselves is final
+    return rcvd.code in RETRYABLE_CLOSE_CODES
 
 
 def websocket_url(base_url: str) -> str:
@@ -77,31 +120,75 @@ def _raise_envelope(message: str | bytes, closed: Exception) -> None:
 
 
 class SessionStream:
-    """A blocking websocket stream of one session; build with ``ResWorldClient.stream``."""
+    """A blocking websocket stream of one session; build with ``ResWorldClient.stream``.
 
-    def __init__(self, ws: Any, session_id: str, encoding: str, timeout_s: float | None):
-        self._ws = ws
+    Args:
+        url: the stream's ``ws(s)://`` URL.
+        session_id: the session (also sent as ``X-Session-Id``, the router's key).
+        headers: upgrade request headers (API key).
+        encoding: ``json`` or ``msgpack`` messages.
+        timeout_s: how long ``receive`` waits for one reply (None: forever).
+        open_timeout_s: how long one opening handshake may take.
+        reconnect: what to do when the connection is lost (:class:`ReconnectPolicy`).
+        sleep, clock: the waits between reconnect attempts and the time they are measured by.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        session_id: str,
+        headers: dict[str, str],
+        encoding: str,
+        timeout_s: float | None,
+        open_timeout_s: float = 10.0,
+        reconnect: ReconnectPolicy | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.url = url
         self.session_id = session_id
+        self._headers = {**_ws_headers(headers), "X-Session-Id": session_id}  # the routing key behind a router
         self.encoding = check_encoding(encoding)
         self.timeout_s = timeout_s
-        self.pending = 0
+        self.open_timeout_s = open_timeout_s
+        self.reconnect = reconnect or ReconnectPolicy()
+        self._sleep = sleep
+        self._clock = clock
+        self._unanswered: deque[str | bytes] = deque()  # sent, reply not yet received: re-sent after a reconnect
+        self.reconnects = 0
+        self._ws: Any = self._open()
 
     @classmethod
     def connect(
-        cls, ws_base: str, session_id: str, headers: dict[str, str], encoding: str, timeout_s: float | None, open_timeout_s: float = 10.0
+        cls,
+        ws_base: str,
+        session_id: str,
+        headers: dict[str, str],
+        encoding: str,
+        timeout_s: float | None,
+        open_timeout_s: float = 10.0,
+        reconnect: ReconnectPolicy | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
     ) -> "SessionStream":
+        return cls(ws_base + stream_path(session_id), session_id, headers, encoding, timeout_s, open_timeout_s, reconnect, sleep, clock)
+
+    def _open(self) -> Any:
         from websockets.sync.client import connect
 
         # websockets >= 17.1 asks direct (non-`with`) use to say so; older versions have no flag
         direct = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
-        ws = connect(
-            ws_base + stream_path(session_id),
-            additional_headers={**_ws_headers(headers), "X-Session-Id": session_id},
-            open_timeout=open_timeout_s,
-            max_size=MAX_MESSAGE_BYTES,
-            **direct,
-        )
-        return cls(ws, session_id, encoding, timeout_s)
+        return connect(self.url, additional_headers=self._headers, open_timeout=self.open_timeout_s, max_size=MAX_MESSAGE_BYTES, **direct)
+
+    @property
+    def pending(self) -> int:
+        """Frames sent whose replies have not been received."""
+        return len(self._unanswered)
+
+    @property
+    def replica_id(self) -> str | None:
+        """``X-Replica-Id`` of the replica the current connection reached."""
+        return self._ws.response.headers.get("x-replica-id")
 
     def __enter__(self) -> "SessionStream":
         return self
@@ -120,26 +207,83 @@ class SessionStream:
         """Send an already encoded message (``encode_message``)."""
         from websockets.exceptions import ConnectionClosed
 
+        self._unanswered.append(message)
         try:
             self._ws.send(message)
         except ConnectionClosed as closed:
-            # the service closes a refused stream (bad key or session id) after one error message
-            try:
-                last = self._ws.recv(timeout=0)
-            except Exception:
-                raise closed from None
-            _raise_envelope(last, closed)
-        self.pending += 1
+            if not (is_retryable_close(closed) and self.reconnect.max_attempts > 0):
+                self._unanswered.pop()
+                # the service closes a refused stream (bad key or session id) after one error message
+                try:
+                    last = self._ws.recv(timeout=0)
+                except Exception:
+                    raise closed from None
+                _raise_envelope(last, closed)
+            self._resume(closed)  # re-sends this message too
 
     def receive(self) -> FrameResult:
         """The reply to the oldest submitted frame (APIError if it was refused)."""
-        message = self._ws.recv(timeout=self.timeout_s)
-        self.pending = max(0, self.pending - 1)
+        from websockets.exceptions import ConnectionClosed
+
+        if not self._unanswered:
+            raise ResWorldError("no frame awaits a reply (submit one first)")
+        resumes = 0
+        while True:
+            try:
+                message = self._ws.recv(timeout=self.timeout_s)
+                break
+            except ConnectionClosed as closed:
+                # bounded here too: a replica that takes the stream and dies again every time
+                if not (is_retryable_close(closed) and resumes < self.reconnect.max_attempts):
+                    raise
+                resumes += 1
+                self._resume(closed)
+        self._unanswered.popleft()
         return decode_reply(message)
 
     def send(self, frame: FrameBase, all_modes: bool = False) -> FrameResult:
         self.submit(frame, all_modes)
         return self.receive()
+
+    def _resume(self, lost: Exception) -> None:
+        """Open the stream again and re-send every unanswered frame, oldest first.
+
+        Replies that arrived before the loss were taken already (each frame leaves
+        ``_unanswered`` with its reply), so every frame still there gets exactly one
+        reply, from the new connection.
+        """
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake
+
+        policy = self.reconnect
+        start = self._clock()
+        error: Exception = lost
+        for attempt in range(policy.max_attempts):
+            wait = policy.wait_s(attempt)
+            if self._clock() - start + wait > policy.max_total_s:
+                break
+            if wait > 0:
+                self._sleep(wait)
+            try:
+                ws = self._open()
+            except (OSError, TimeoutError, InvalidHandshake) as exc:  # no replica reachable yet, or the router's 502/503
+                error = exc
+                continue
+            try:
+                self._ws.close()  # the old connection's resources; the connection itself is gone
+            except Exception:
+                pass
+            self._ws = ws
+            self.reconnects += 1
+            try:
+                for message in self._unanswered:
+                    ws.send(message)
+            except ConnectionClosed as closed:
+                if not is_retryable_close(closed):
+                    raise
+                error = closed
+                continue
+            return
+        raise ResWorldError(f"stream of session {self.session_id!r} lost and not reopened: {type(error).__name__}: {error}") from error
 
 
 class AsyncSessionStream:
@@ -206,4 +350,13 @@ class AsyncSessionStream:
         return await self.receive()
 
 
-__all__ = ["APIError", "AsyncSessionStream", "SessionStream", "decode_reply", "encode_message", "websocket_url"]
+__all__ = [
+    "APIError",
+    "AsyncSessionStream",
+    "NO_RECONNECT",
+    "ReconnectPolicy",
+    "SessionStream",
+    "decode_reply",
+    "encode_message",
+    "websocket_url",
+]
