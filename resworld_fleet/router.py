@@ -99,10 +99,13 @@ class RouterConfig:
         host: the address the router binds.
         max_body_bytes: largest request body; the service's ``max_body_bytes``.
         connect_timeout_s: how long a connection to one replica may take before the next is tried.
-        read_timeout_s: longest wait for an HTTP reply (the service's ``request_timeout_s``
-            bounds its own waits, so this only catches a hung replica).
+        read_timeout_s: longest wait for an HTTP reply: the service's ``request_timeout_s`` plus a
+            margin (:func:`deadline_timeouts`). A replica bounds its own waits by that deadline, so
+            only a hung one runs past it, and its request then goes to the next replica on the ring.
         stream_timeout_s: idle time after which a websocket through the router is closed.
-        retry_timeout_s: how long one request may spend going from replica to replica.
+        retry_timeout_s: how long one request may spend going from replica to replica; longer
+            than ``connect_timeout_s + read_timeout_s``, else a request that timed out on a hung
+            replica would never be passed on.
         max_fails: failed attempts within ``fail_timeout_s`` after which a replica is left
             out of the ring for ``fail_timeout_s`` (whole seconds: nginx takes no less).
         fail_timeout_s: see ``max_fails``.
@@ -124,6 +127,8 @@ class RouterConfig:
             under the replicas' ``max_connections_per_client``, as they see every router connection
             coming from the router's one address. None leaves it out.
         user: user and group the workers run as (``worker_user()``); None leaves it out.
+        drain_timeout_s: on a graceful stop (SIGQUIT), how long requests in progress may go on
+            (``worker_shutdown_timeout``: open websockets are closed after it).
     """
 
     replicas: tuple[str, ...]
@@ -132,9 +137,9 @@ class RouterConfig:
     host: str = "127.0.0.1"
     max_body_bytes: int = 64 * 1024 * 1024
     connect_timeout_s: float = 2.0
-    read_timeout_s: float = 60.0
+    read_timeout_s: float = 35.0
     stream_timeout_s: float = 3600.0
-    retry_timeout_s: float = 30.0
+    retry_timeout_s: float = 75.0
     max_fails: int = 1
     fail_timeout_s: float = 5.0
     retry_after_s: int = 1
@@ -149,6 +154,7 @@ class RouterConfig:
     max_connections: int = 2048
     replica_max_connections: int | None = 128
     user: tuple[str, str] | None = None
+    drain_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
         if not self.replicas:
@@ -166,9 +172,14 @@ class RouterConfig:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("connect_timeout_s", "read_timeout_s", "stream_timeout_s", "retry_timeout_s", "fail_timeout_s",
-                     "header_timeout_s", "body_timeout_s", "keepalive_timeout_s"):
+                     "header_timeout_s", "body_timeout_s", "keepalive_timeout_s", "drain_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.retry_timeout_s > self.connect_timeout_s + self.read_timeout_s:
+            raise ValueError(
+                f"retry_timeout_s ({self.retry_timeout_s:g}) must exceed connect_timeout_s + read_timeout_s "
+                f"({self.connect_timeout_s + self.read_timeout_s:g}): a request that timed out on a hung replica would not be passed on"
+            )
         if self.max_header_bytes < 2048:
             raise ValueError(f"max_header_bytes must be >= 2048, got {self.max_header_bytes}")
         if self.replica_max_connections is not None and self.replica_max_connections <= self.keepalive:
@@ -197,6 +208,18 @@ class RouterConfig:
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}"
+
+
+def deadline_timeouts(request_timeout_s: float, margin_s: float = 5.0, connect_timeout_s: float = 2.0) -> dict[str, float]:
+    """``read_timeout_s`` and ``retry_timeout_s`` of a router in front of replicas with this ``request_timeout_s``.
+
+    A replica answers every request within its deadline (an error envelope at worst), so
+    a reply later than deadline + ``margin_s`` means the replica hangs: nginx gives up on
+    it and passes the request to the next replica on the ring, which has a whole deadline
+    of its own (hence the retry budget of two attempts).
+    """
+    read = request_timeout_s + margin_s
+    return {"connect_timeout_s": connect_timeout_s, "read_timeout_s": read, "retry_timeout_s": 2 * (connect_timeout_s + read)}
 
 
 def _ms(seconds: float) -> str:
@@ -242,6 +265,7 @@ master_process on;
 worker_processes {config.worker_processes};
 pid {config.pid_path};
 error_log {config.error_log} warn;
+worker_shutdown_timeout {_ms(config.drain_timeout_s)};
 
 events {{
     worker_connections {config.worker_connections};
@@ -381,14 +405,16 @@ class Nginx:
     """One router process: ``with Nginx(config) as router: router.url``.
 
     Entering writes the config, checks it (``nginx -t``), starts nginx in the
-    foreground and returns once the listen port accepts connections; leaving stops
-    it (TERM, then KILL). ``reload(replicas)`` swaps the ring of a running router.
+    foreground and returns once the listen port accepts connections; leaving drains
+    it: SIGQUIT (nginx's graceful shutdown: no new connections, requests in progress
+    finish, at most ``drain_timeout_s``), then TERM and KILL if it has not exited.
+    ``reload(replicas)`` swaps the ring of a running router.
 
     Args:
         config: the router to run; its ``prefix`` directory is created if missing.
         binary: the nginx executable (default: :func:`find_program`).
         ready_timeout_s: how long start-up may take.
-        stop_timeout_s: how long nginx may take to exit after TERM before it is killed.
+        stop_timeout_s: how long nginx may take to exit after the drain before it is terminated.
     """
 
     def __init__(self, config: RouterConfig, binary: str | None = None, *, ready_timeout_s: float = 30.0, stop_timeout_s: float = 10.0):
@@ -474,7 +500,13 @@ class Nginx:
     def __exit__(self, *exc) -> None:
         if self.process is None:
             return
-        stop_process(self.process, self.stop_timeout_s)  # nginx: TERM is the fast shutdown, workers included
+        if self.process.poll() is None:
+            # QUIT, not TERM: TERM is nginx's fast shutdown, which cuts the requests in progress
+            os.kill(self.process.pid, signal.SIGQUIT)
+            try:
+                self.process.wait(self.config.drain_timeout_s + self.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                stop_process(self.process, self.stop_timeout_s)  # TERM is the fast shutdown, workers included
         self._stderr_file.close()
 
     def _fail(self, message: str) -> NoReturn:
