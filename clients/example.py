@@ -25,7 +25,7 @@ from clients.sdk.frames import frame_from_world
 from resworld_data.world import KEYFRAME_INTERVAL_S, RenderConfig, Scene
 from service.schemas import PlanRequest
 
-DEFAULT_FRAME = 10
+DEFAULT_FRAME = 30  # t = 15 s of scene 0: the car drives at about 7 m/s (at 5 s it waits at a red light)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
