@@ -159,19 +159,9 @@ class SessionStream:
         self._ws: Any = self._open()
 
     @classmethod
-    def connect(
-        cls,
-        ws_base: str,
-        session_id: str,
-        headers: dict[str, str],
-        encoding: str,
-        timeout_s: float | None,
-        open_timeout_s: float = 10.0,
-        reconnect: ReconnectPolicy | None = None,
-        sleep: Callable[[float], None] = time.sleep,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> "SessionStream":
-        return cls(ws_base + stream_path(session_id), session_id, headers, encoding, timeout_s, open_timeout_s, reconnect, sleep, clock)
+    def connect(cls, ws_base: str, session_id: str, *args: Any, **kwargs: Any) -> "SessionStream":
+        """The stream of ``session_id`` under the service's ``ws(s)://`` base; the rest as for the constructor."""
+        return cls(ws_base + stream_path(session_id), session_id, *args, **kwargs)
 
     def _open(self) -> Any:
         from websockets.sync.client import connect
