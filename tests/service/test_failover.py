@@ -180,9 +180,11 @@ def test_store_restart_mid_stream_degrades_then_writes_back(warp_model, warp_ref
                     store.process.wait(10)
                 if i == 9:
                     store.__enter__()  # the same port, an empty store (nothing was persisted)
-                    deadline = time.monotonic() + 60  # the replica's sweeper finds it back and writes the session
-                    while client.get("/readyz", headers={"X-Session-Id": "s-restart"}).json()["detail"] is not None:
-                        assert time.monotonic() < deadline, "the replica never noticed the store was back"
+                    # every replica's sweeper finds it back (the owner writes the session; the other,
+                    # asked below, must be reading the store again too, past its backoff)
+                    deadline = time.monotonic() + 60
+                    while any(httpx.get(rep.server.url + "/readyz", timeout=5).json()["detail"] for rep in f.replicas):
+                        assert time.monotonic() < deadline, "a replica never noticed the store was back"
                         time.sleep(0.05)
                 r = post(client, {"frames": [frame_json(frame, cams, session_id="s-restart")], "all_modes": True}, "s-restart", retries=0)
                 assert r.status_code == 200, r.text

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -179,17 +180,25 @@ def test_router_timeouts_follow_the_request_deadline(healing, tmp_path):
         RouterConfig(replicas=("127.0.0.1:9000",), port=8080, prefix=tmp_path, read_timeout_s=40.0, retry_timeout_s=30.0)
 
 
+def _accepts(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=2).close()
+    except OSError:
+        return False
+    return True
+
+
 def test_stopping_the_router_drains_requests_in_progress(tmp_path):
     try:
         binary = find_program("nginx", "nginx")
     except MissingProgram as exc:
         pytest.fail(str(exc))
-    arrived = threading.Event()
+    arrived, release = threading.Event(), threading.Event()
 
     class Slow(BaseHTTPRequestHandler):
         def do_GET(self) -> None:
             arrived.set()
-            time.sleep(1.0)  # still answering when the router is told to stop
+            release.wait(30)  # still answering when the router is told to stop
             self.send_response(200)
             self.send_header("Content-Length", "4")
             self.end_headers()
@@ -207,9 +216,18 @@ def test_stopping_the_router_drains_requests_in_progress(tmp_path):
         client = threading.Thread(target=lambda: replies.append(httpx.get(router.url + "/slow", timeout=30)))
         client.start()
         assert arrived.wait(20), "the request never reached the upstream"
-        router.__exit__(None, None, None)
+        stopping = threading.Thread(target=router.__exit__, args=(None, None, None))
+        stopping.start()
+        # nginx closes its listener on QUIT and keeps the request it holds: only then may the upstream answer
+        deadline = time.monotonic() + 20
+        while _accepts(config.port) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _accepts(config.port), "the router never began its graceful stop"
+        release.set()
+        stopping.join(30)
         client.join(30)
     finally:
+        release.set()
         router.__exit__(None, None, None)
         upstream.shutdown()
     assert router.process.returncode == 0  # exited by itself after the drain, not killed
