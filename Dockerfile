@@ -1,35 +1,15 @@
-# ResWorld Serve: multi-stage image.
+# ResWorld Serve: the runtime image.
 #   build:   docker build -t resworld-serve .
 #   run:     docker run -p 8000:8000 resworld-serve
 #            docker run -e RESWORLD_PORT=9000 -e RESWORLD_MAX_BATCH_SIZE=4 -p 9000:9000 resworld-serve
 # The service reads its settings from RESWORLD_* variables: CMD passes no flags, so the
 # ENV line below and `docker run -e` decide, and the health check asks RESWORLD_PORT.
-# Stage 1 exports the shipped weights to ONNX (needs torch); stage 2 is the runtime
-# (onnxruntime, FastAPI, the Redis/Valkey store client; no torch) with the exported
-# model baked in. deploy/k8s runs this image (docs/deploy.md).
-
-FROM python:3.11-slim AS export
-WORKDIR /src
-# CPU wheels of torch; the default index would bring a multi-GB CUDA build
-RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
-COPY pyproject.toml README.md ./
-COPY resworld resworld
-COPY resworld_data resworld_data
-COPY resworld_runtime resworld_runtime
-COPY model model
-COPY export export
-COPY service service
-COPY resworld_fleet resworld_fleet
-COPY clients clients
-COPY resworld_cli resworld_cli
-COPY bench bench
-COPY weights weights
-RUN pip install --no-cache-dir '.[train,serve]' \
- && if [ -f weights/tiny.safetensors ]; then \
-      resworld export --config tiny --checkpoint weights/tiny.safetensors --out /model; \
-    else \
-      resworld export --config tiny --random-init --seed 0 --out /model; \
-    fi
+# The image serves the shipped model as it is exported in the repository
+# (weights/tiny-export, checked against a fresh export of weights/tiny.safetensors by the
+# tests), so building it needs no torch: onnxruntime, FastAPI and the Redis/Valkey store
+# client only. Another export (inside the build context; .dockerignore leaves out artifacts/):
+#   docker build --build-arg MODEL_DIR=weights/mine-export .
+# deploy/k8s runs this image (docs/deploy.md).
 
 FROM python:3.11-slim AS runtime
 WORKDIR /app
@@ -43,7 +23,8 @@ COPY resworld_cli resworld_cli
 RUN pip install --no-cache-dir '.[serve]' \
  && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
  && useradd --create-home --uid 10001 resworld
-COPY --from=export --chown=resworld:resworld /model /model
+ARG MODEL_DIR=weights/tiny-export
+COPY --chown=resworld:resworld ${MODEL_DIR} /model
 USER resworld
 ENV RESWORLD_MODEL_DIR=/model RESWORLD_HOST=0.0.0.0 RESWORLD_PORT=8000
 EXPOSE 8000

@@ -1,22 +1,35 @@
-# Set-up and everyday commands. Every target builds the virtual environment first.
+# Set-up and everyday commands. Each target builds the virtual environment it needs first:
+# serving needs only the runtime (no torch, no dev tools), testing and training everything.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-MODEL_DIR ?= artifacts/tiny
+# The shipped model, exported to ONNX beside its weights (make ship-export writes it; a test
+# checks it against a fresh export): serving it needs no torch and no export step.
+SHIPPED_MODEL := weights/tiny-export
+MODEL_DIR ?= $(SHIPPED_MODEL)
+# make export: WEIGHTS (a safetensors checkpoint) exported to EXPORT_DIR; serve it with MODEL_DIR=$(EXPORT_DIR).
 CONFIG ?= tiny
 WEIGHTS ?= weights/tiny.safetensors
+EXPORT_DIR ?= artifacts/tiny
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: venv test test-all serve export bench clean
+.PHONY: venv serve-venv test test-all serve export ship-export bench clean
 
+# The runtime only: onnxruntime, FastAPI and the clients (pyproject's serve extra).
+serve-venv: $(VENV)/.serve-installed
+
+$(VENV)/.serve-installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[serve]'
+	touch $@
+
+# Everything: torch (pinned), the export and training side, the test tools.
 venv: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev]'
+$(VENV)/.installed: pyproject.toml $(VENV)/.serve-installed
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
 	touch $@
 
 # Two pytest-xdist workers, a test file each at a time: much of the suite waits on real
@@ -30,24 +43,24 @@ test-all: venv system-deps
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
-# Export the shipped weights once (again only when the weights or the code change).
-export: $(MODEL_DIR)/manifest.json
+# Export WEIGHTS to EXPORT_DIR (again only when the weights or the code change).
+export: $(EXPORT_DIR)/manifest.json
 
-$(MODEL_DIR)/manifest.json: $(VENV)/.installed $(wildcard $(WEIGHTS)) $(wildcard model/*.py export/*.py resworld/*.py resworld_runtime/*.py)
-	@if [ -f $(WEIGHTS) ]; then \
-	  $(VENV)/bin/resworld export --config $(CONFIG) --checkpoint $(WEIGHTS) --out $(MODEL_DIR); \
-	else \
-	  echo "no $(WEIGHTS): exporting a seeded random-init $(CONFIG) model (GET /v1/model says trained: false)"; \
-	  $(VENV)/bin/resworld export --config $(CONFIG) --random-init --seed 0 --out $(MODEL_DIR); \
-	fi
+$(EXPORT_DIR)/manifest.json: $(VENV)/.installed $(WEIGHTS) $(wildcard model/*.py export/*.py resworld/*.py resworld_runtime/*.py)
+	$(VENV)/bin/resworld export --config $(CONFIG) --checkpoint $(WEIGHTS) --out $(EXPORT_DIR)
 
-serve: export
+# Re-export the shipped weights into the shipped model (after retraining them or changing the graphs).
+ship-export: venv
+	rm -rf $(SHIPPED_MODEL)
+	$(VENV)/bin/resworld export --config tiny --checkpoint weights/tiny.safetensors --out $(SHIPPED_MODEL)
+
+serve: serve-venv
 	$(VENV)/bin/resworld serve --model-dir $(MODEL_DIR) --host $(HOST) --port $(PORT)
 
 # Store (redis-server), $(REPLICAS) replicas and the nginx session router on $(HOST):$(PORT) (docs/deploy.md).
 REPLICAS ?= 2
 .PHONY: fleet system-deps
-fleet: export system-deps
+fleet: serve-venv system-deps
 	$(VENV)/bin/resworld fleet --model-dir $(MODEL_DIR) --replicas $(REPLICAS) --host $(HOST) --port $(PORT) --state-file artifacts/fleet.json
 
 # nginx and redis-server (Debian packages) run the fleet and its tests, chromium the viewer tests; installed only when missing.
@@ -64,7 +77,7 @@ system-deps:
 
 # The service on the shipped model, synthetic scenes streamed to it live, the viewer URL printed (Ctrl-C stops).
 .PHONY: demo
-demo: export
+demo: serve-venv
 	$(VENV)/bin/resworld demo --model-dir $(MODEL_DIR) --port $(PORT)
 
 bench: venv
@@ -72,7 +85,7 @@ bench: venv
 
 # The store write-through, failover and 1-vs-2-replica measurements: docs/FLEET.md + docs/fleet.json.
 .PHONY: bench-fleet
-bench-fleet: export system-deps
+bench-fleet: venv system-deps
 	$(VENV)/bin/resworld bench fleet --model-dir $(MODEL_DIR)
 
 # Soak (closed loop, SOAK_SESSIONS for SOAK_S) then open-loop overload (OVERLOAD x capacity
@@ -85,7 +98,7 @@ OVERLOAD_S ?= 60
 SOAK_MD ?= docs/SOAK.md
 SOAK_JSON ?= docs/soak.json
 .PHONY: soak
-soak: export
+soak: venv
 	$(VENV)/bin/resworld bench soak --model-dir $(MODEL_DIR) --sessions $(SOAK_SESSIONS) --soak-s $(SOAK_S) \
 	  --overload $(OVERLOAD) --overload-s $(OVERLOAD_S) --markdown $(SOAK_MD) --json $(SOAK_JSON)
 
@@ -96,6 +109,6 @@ clean:
 DRIVE_SCENES ?= 8
 DRIVE_SEED ?= 1
 .PHONY: drive
-drive: export
+drive: venv
 	$(VENV)/bin/resworld drive --model-dir $(MODEL_DIR) --scenes $(DRIVE_SCENES) --seed $(DRIVE_SEED) --workers 2 --pdm-every 4 \
 	  --json artifacts/drive/drive.json --markdown artifacts/drive/drive.md --out artifacts/drive

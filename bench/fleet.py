@@ -1,6 +1,6 @@
 """``make bench-fleet``: what session state outside the process costs, measured side by side.
 
-    resworld bench fleet --model-dir artifacts/tiny                 # docs/FLEET.md + docs/fleet.json
+    resworld bench fleet --model-dir weights/tiny-export               # docs/FLEET.md + docs/fleet.json
     resworld bench fleet --rounds 5 --load-s 8 --markdown /tmp/f.md --json /tmp/f.json   # a quick check
 
 Three measurements, each against its baseline in the same run:
@@ -48,7 +48,7 @@ import numpy as np
 class FleetBenchConfig:
     """One run. Times in seconds."""
 
-    model_dir: Path = Path("artifacts/tiny")
+    model_dir: Path = Path("weights/tiny-export")
     rounds: int = 15  # alternating rounds of the store-write measurement
     writes_per_round: int = 20
     failovers: int = 3

@@ -1,6 +1,6 @@
 """``make soak``: a long closed-loop soak, then an open-loop overload, on the shipped model.
 
-    resworld bench soak --model-dir artifacts/tiny                      # 16 sessions x 10 min, then 4x capacity x 1 min
+    resworld bench soak --model-dir weights/tiny-export                    # 16 sessions x 10 min, then 4x capacity x 1 min
     resworld bench soak --soak-s 20 --overload-s 10 --markdown /tmp/soak.md --json /tmp/soak.json   # a quick check
 
 Starts ``resworld serve`` itself (``resworld_fleet.process.ServerProcess``) on an exported
@@ -39,7 +39,7 @@ from typing import Any
 class SoakConfig:
     """One ``make soak`` run. Times in seconds."""
 
-    model_dir: Path = Path("artifacts/tiny")
+    model_dir: Path = Path("weights/tiny-export")
     sessions: int = 16
     soak_s: float = 600.0
     window_s: float = 30.0  # soak timeline resolution
@@ -74,7 +74,7 @@ def run(cfg: SoakConfig, log=print) -> dict[str, Any]:
     from resworld_fleet.process import ServerProcess
 
     if not (cfg.model_dir / "manifest.json").is_file():
-        raise FileNotFoundError(f"{cfg.model_dir / 'manifest.json'} not found: run `make export` first")
+        raise FileNotFoundError(f"{cfg.model_dir / 'manifest.json'} not found: export a model there first (`make export`, or `make ship-export` for the shipped one)")
     settings = {"RESWORLD_INTRA_OP_THREADS": str(cfg.threads)}
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()

@@ -1,8 +1,8 @@
 """``resworld demo``: the service on the shipped model, synthetic scenes streamed to it in real time, the viewer.
 
 Starts ``resworld serve`` (:class:`resworld_fleet.process.ServerProcess`) on ``--model-dir``
-(exported first from ``--checkpoint``, ``weights/tiny.safetensors`` by default, when the
-directory holds no model, as ``make export`` does), then drives synthetic scenes
+(the shipped export, ``weights/tiny-export``, by default; another directory that holds no
+model yet is exported first from ``--checkpoint``), then drives synthetic scenes
 (``resworld_data.world``) through it at their own clock, one session per scene, in a loop,
 and prints the viewer URL. The frames go only to the server it started: another server
 already on ``--port`` is an error, not a target. Ctrl-C stops the stream and the server.
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_MODEL_DIR = ROOT / "artifacts" / "tiny"
+DEFAULT_MODEL_DIR = ROOT / "weights" / "tiny-export"
 DEFAULT_CHECKPOINT = ROOT / "weights" / "tiny.safetensors"
 
 

@@ -1,6 +1,6 @@
 """``resworld drive``: the served planner and its baselines in closed loop, scored like NAVSIM and Bench2Drive.
 
-    resworld drive --model-dir artifacts/tiny --scenes 4 --seed 1 --json drive.json --markdown drive.md
+    resworld drive --model-dir weights/tiny-export --scenes 4 --seed 1 --json drive.json --markdown drive.md
     resworld drive --url http://127.0.0.1:8000 --scenes 4 --seed 1 --methods model,prior --json drive.json
 
 Episode ``i`` of a run is the synthetic scene seeded ``(seed, i)`` (the training data is

@@ -49,10 +49,18 @@ def _stages() -> dict[str, list[str]]:
     return stages
 
 
+def _args(stage: list[str]) -> dict[str, str]:
+    """The defaults of a stage's ``ARG NAME=default`` lines."""
+    return dict(shlex.split(line)[1].split("=", 1) for line in stage if line.upper().startswith("ARG ") and "=" in line)
+
+
 def _copied_sources(stage: list[str]) -> list[str]:
-    """The build-context sources of a stage's COPY/ADD lines (``--from`` copies excluded)."""
+    """The build-context sources of a stage's COPY/ADD lines (``--from`` copies excluded), ARG defaults filled in."""
     sources = []
+    defaults = _args(stage)
     for line in stage:
+        for name, value in defaults.items():
+            line = line.replace("${" + name + "}", value)
         words = shlex.split(line)
         if words[0].upper() not in ("COPY", "ADD"):
             continue
@@ -93,7 +101,8 @@ def test_runtime_stage_copies_no_training_code():
     runtime = _stages()["runtime"]
     sources = _copied_sources(runtime)
     assert sources, "the runtime stage copies the service"
-    packages = [s.rstrip("/") for s in sources if s not in ("pyproject.toml", "README.md")]
+    model_dir = _args(runtime)["MODEL_DIR"]
+    packages = [s.rstrip("/") for s in sources if s not in ("pyproject.toml", "README.md", model_dir)]
     # whole packages, never a list of files picked out of one
     assert all((ROOT / s).is_dir() and (ROOT / s / "__init__.py").is_file() and "/" not in s for s in packages), sources
     assert not set(packages) & {"bench", "clients", "weights", "model", "export", "resworld_data", "resworld_fleet"}, sources
@@ -120,7 +129,11 @@ def test_runtime_stage_copies_every_module_the_service_imports():
 def test_runtime_stage_serves_the_exported_model_as_a_non_root_user():
     runtime = _stages()["runtime"]
     text = "\n".join(runtime)
-    assert any(line.startswith("COPY --from=export") and " /model" in line for line in runtime)
+    # the shipped export as it is in the repository: a manifest and its graphs, no checkpoint, no export stage
+    assert list(_stages()) == ["runtime"]
+    model_dir = ROOT / _args(runtime)["MODEL_DIR"]
+    assert any(line.startswith("COPY") and line.endswith("${MODEL_DIR} /model") for line in runtime)
+    assert (model_dir / "manifest.json").is_file() and not list(model_dir.glob("*.safetensors"))
     assert "USER resworld" in text and "'.[serve]'" in text
     assert _env(runtime)["RESWORLD_MODEL_DIR"] == "/model"
 
