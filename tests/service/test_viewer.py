@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 import pytest
 
@@ -124,10 +125,14 @@ def _stream(url: str, frames, start: int, stop: int, **kwargs) -> list:
 def test_viewer_follows_a_session_through_reset_and_restart(browser, warp_model, scene_frames, tmp_path):
     page = browser.new_page(viewport=VIEWPORT)
     console = Console(page)
+    sockets: list[str] = []
+    page.on("websocket", lambda ws: sockets.append(ws.url))
     first = ServerProcess(warp_model.model_dir, SERVER_SETTINGS)
     with first:
         page.goto(f"{first.url}/viewer?session_id={SESSION}")
         _wait_state(page, "live")
+        # the watch stream carries the session key where routers that hash a query parameter look
+        assert sockets and all(parse_qs(urlsplit(url).query)["session_id"] == [SESSION] for url in sockets), sockets
         replies = _stream(first.url, scene_frames, 0, 6)
         last = replies[-1]
         _wait_timestamp(page, last.timestamp)

@@ -263,8 +263,11 @@
 
   function watchUrl() {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
-    const query = token ? `?token=${encodeURIComponent(token)}` : "";
-    return `${scheme}://${location.host}/v1/sessions/${encodeURIComponent(sessionId)}/watch${query}`;
+    // the session id again as a query parameter: a router that hashes a header or a query
+    // parameter, not the path (ingress-nginx, Envoy), then sends the watcher to the session's replica
+    const query = new URLSearchParams({ session_id: sessionId });
+    if (token) query.set("token", token);
+    return `${scheme}://${location.host}/v1/sessions/${encodeURIComponent(sessionId)}/watch?${query}`;
   }
 
   function connect() {
