@@ -19,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--checkpoint", type=Path, help="a .safetensors checkpoint, run in PyTorch")
     model.add_argument("--model-dir", type=Path, help="an exported model directory (manifest.json), run through onnxruntime")
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--data", help="synthetic dataset directory")
+    source.add_argument("--data", action="append",
+                        help="synthetic dataset directory; repeat it (e.g. one held-out seed each) for a line per dataset and all of them pooled")
     source.add_argument("--nuscenes", metavar="DATAROOT", help="a nuScenes tree: L2 on one scene, inputs as the released pipeline builds them")
     parser.add_argument("--nuscenes-version", default="v1.0-mini", help="nuScenes table directory (default %(default)s)")
     parser.add_argument("--scene", default=None, help="nuScenes scene name (with --nuscenes)")
@@ -37,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from resworld_data.world import SynthDataset
     from resworld_data.samples import SampleTable
-    from model.evaluate import evaluate, load_planner, markdown_table
+    from model.evaluate import evaluate_groups, load_planner, markdown_groups, markdown_table
 
     import sys
 
@@ -47,15 +48,24 @@ def run(args: argparse.Namespace) -> int:
     if args.model_dir is not None and not (args.model_dir / "manifest.json").is_file():
         print(f"resworld eval: --model-dir {args.model_dir}: no manifest.json (an exported model directory)", file=sys.stderr)
         return 2
+    if args.data is not None and len(set(args.data)) != len(args.data):
+        print(f"resworld eval: --data names a dataset twice: {args.data}", file=sys.stderr)
+        return 2
     planner, config = load_planner(args.checkpoint or args.model_dir, args.threads)
     if args.nuscenes is not None:
         return _run_nuscenes(args, planner, config)
-    dataset = SynthDataset(args.data)
     split = None if args.split == "all" else args.split
-    samples = SampleTable(dataset, split, config["num_frames"] - 1, require_future=True, wrap_yaw=config.get("can_bus_wrap_yaw", True),
-                          can_bus_rotation=config.get("can_bus_rotation", "quaternion"))
-    result = evaluate(planner, samples, args.batch_size)
-    table = markdown_table(result)
+    groups = {
+        data: SampleTable(SynthDataset(data), split, config["num_frames"] - 1, require_future=True,
+                          wrap_yaw=config.get("can_bus_wrap_yaw", True), can_bus_rotation=config.get("can_bus_rotation", "quaternion"))
+        for data in args.data
+    }  # fmt: skip
+    result = evaluate_groups(planner, groups, args.batch_size)
+    if len(groups) == 1:  # one dataset: its result, as before
+        result = result["pooled"]
+        table = markdown_table(result)
+    else:
+        table = markdown_groups(result)
     print(table)
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")

@@ -98,38 +98,64 @@ def trajectories(planner: Planner, batch: dict[str, np.ndarray]) -> dict[str, np
     return dict(out)
 
 
+class _Tally:
+    """The metric sums of one set of samples: the planner's trajectories, the baselines, the paired averages."""
+
+    def __init__(self, with_planner: bool):
+        self.planned: dict[str, MetricAccumulator] = {"model": MetricAccumulator()} if with_planner else {}
+        self.baselines = {"constant_velocity": MetricAccumulator(), "stationary": MetricAccumulator()}
+        self.paired: list[tuple[Any, dict[str, tuple[float, float]]]] = []  # (cluster, style -> (final, prior) avg L2)
+        self.samples = 0
+
+    def add(self, cluster: Any, sample: dict[str, Any], plans: Mapping[str, np.ndarray]) -> None:
+        """One sample; ``plans``: its commanded mode's cumulative waypoints by trajectory key."""
+        gt = cumulative(sample["gt_future"])
+        occ = occupancy(sample["agent_boxes"], sample["agent_valid"])
+        scored = {key: self.planned.setdefault(METHOD_OF[key], MetricAccumulator()).add(plans[key], gt, occ)
+                  for key in TRAJECTORY_KEYS if key in plans}  # model first, then prior
+        if len(scored) == len(TRAJECTORY_KEYS):
+            final, prior = scored["final_trajectory"], scored["prior_trajectory"]
+            averages = {style: (float(np.mean(list(getattr(final, f"l2_{style}").values()))),
+                                float(np.mean(list(getattr(prior, f"l2_{style}").values())))) for style in ("uniad", "vad")}
+            self.paired.append((cluster, averages))
+        self.baselines["constant_velocity"].add(cumulative(constant_velocity_offsets(sample["can_bus"][0])), gt, occ)
+        self.baselines["stationary"].add(np.zeros_like(gt), gt, occ)
+        self.samples += 1
+
+    def result(self) -> dict[str, Any]:
+        rows = [row for name, acc in {**self.planned, **self.baselines}.items() for row in acc.rows(name)]
+        result: dict[str, Any] = {"rows": rows, "samples": self.samples}
+        if self.paired:
+            result["refinement"] = refinement_interval(self.paired)
+        return result
+
+
 def evaluate(planner: Planner | None, samples: Sequence[dict[str, Any]], batch_size: int = 4) -> dict[str, Any]:
     """Metrics of the planner (if any: its final and, when it gives one, its prior
     trajectory) and the baselines over samples with a full future."""
-    baselines = {"constant_velocity": MetricAccumulator(), "stationary": MetricAccumulator()}
-    planned: dict[str, MetricAccumulator] = {}  # "model" (final), "prior" if the planner gives it
-    if planner is not None:
-        planned["model"] = MetricAccumulator()
-    kept = 0
-    paired: list[tuple[Any, dict[str, tuple[float, float]]]] = []  # (scene, style -> (final, prior) avg L2)
-    for chunk in _scored_chunks(samples, batch_size):
-        preds = trajectories(planner, stack(chunk, INPUT_KEYS)) if planner is not None else {}
-        for j, sample in enumerate(chunk):
-            gt = cumulative(sample["gt_future"])
-            occ = occupancy(sample["agent_boxes"], sample["agent_valid"])
-            command = int(sample["command"])
-            scored = {}
-            for key in TRAJECTORY_KEYS:  # model first, then prior
-                if key in preds:
-                    scored[key] = planned.setdefault(METHOD_OF[key], MetricAccumulator()).add(cumulative(preds[key][j, command]), gt, occ)
-            if len(scored) == len(TRAJECTORY_KEYS):
-                final, prior = scored["final_trajectory"], scored["prior_trajectory"]
-                averages = {style: (float(np.mean(list(getattr(final, f"l2_{style}").values()))),
-                                    float(np.mean(list(getattr(prior, f"l2_{style}").values())))) for style in ("uniad", "vad")}
-                paired.append((sample.get("scene", ("sample", kept + j)), averages))
-            baselines["constant_velocity"].add(cumulative(constant_velocity_offsets(sample["can_bus"][0])), gt, occ)
-            baselines["stationary"].add(np.zeros_like(gt), gt, occ)
-        kept += len(chunk)
-    rows = [row for name, acc in {**planned, **baselines}.items() for row in acc.rows(name)]
-    result: dict[str, Any] = {"rows": rows, "samples": kept}
-    if paired:
-        result["refinement"] = refinement_interval(paired)
-    return result
+    return evaluate_groups(planner, {"": samples}, batch_size)["pooled"]
+
+
+def evaluate_groups(planner: Planner | None, groups: Mapping[str, Sequence[dict[str, Any]]], batch_size: int = 4) -> dict[str, Any]:
+    """:func:`evaluate` of each group of samples (e.g. one held-out dataset seed each) and of all of them pooled.
+
+    Returns ``{"groups": {name: result}, "pooled": result}``, each in :func:`evaluate`'s
+    layout. The pooled refinement interval resamples the scenes of every group together
+    (a scene is the pair (group, scene)), so it is one interval over all held-out scenes
+    rather than an average of per-group intervals.
+    """
+    pooled = _Tally(planner is not None)
+    tallies = {name: _Tally(planner is not None) for name in groups}
+    for name, samples in groups.items():
+        for chunk in _scored_chunks(samples, batch_size):
+            preds = trajectories(planner, stack(chunk, INPUT_KEYS)) if planner is not None else {}
+            for j, sample in enumerate(chunk):
+                command = int(sample["command"])
+                plans = {key: cumulative(pred[j, command]) for key, pred in preds.items()}
+                cluster = (name, sample.get("scene", ("sample", tallies[name].samples)))
+                for tally in (tallies[name], pooled):
+                    tally.add(cluster, sample, plans)
+    return {"groups": {name: t.result() for name, t in tallies.items()}, "pooled": pooled.result()}
 
 
 def refinement_interval(paired: Sequence[tuple[Any, Mapping[str, tuple[float, float]]]], resamples: int = BOOTSTRAP_RESAMPLES) -> dict[str, Any]:
@@ -242,6 +268,27 @@ def markdown_table(result: dict[str, Any]) -> str:
             text += f", 95 % interval over {gain['clusters']} scenes [{low:+.1f}, {high:+.1f}] %, better in {gain['clusters_better']} of them"
         lines.append(text + "; negative = the refinement helps).")
     return "\n".join(lines)
+
+
+def markdown_groups(result: dict[str, Any]) -> str:
+    """:func:`evaluate_groups`' result: one line per group (the refinement and the collision
+    rates of the final and the prior), then the pooled table."""
+    lines = [
+        "| data | samples | scenes | VAD L2 final | VAD L2 prior | change | 95 % interval | UniAD CR final | UniAD CR prior | CV VAD L2 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, group in [*result["groups"].items(), ("pooled", result["pooled"])]:
+        rows = {(r["method"], r["style"]): r for r in group["rows"]}
+        gain = refinement_gain(group, "vad")
+        cv = rows[("constant_velocity", "vad")]["l2"]["avg"]
+        if gain is None:
+            lines.append(f"| {name} | {group['samples']} | - | - | - | - | - | - | - | {cv:.3f} |")
+            continue
+        low, high = gain.get("ci95_pct", (float("nan"), float("nan")))
+        cr = [rows[(m, "uniad")]["collision"]["avg"] for m in ("model", "prior")]
+        lines.append(f"| {name} | {group['samples']} | {gain.get('clusters', '-')} | {gain['final_l2_avg']:.3f} | {gain['prior_l2_avg']:.3f} | "
+                     f"{gain['change_pct']:+.1f} % | [{low:+.1f}, {high:+.1f}] % | {cr[0]:.2f} % | {cr[1]:.2f} % | {cv:.3f} |")
+    return "\n".join(lines) + "\n\nPooled over every group:\n\n" + markdown_table(result["pooled"])
 
 
 def refinement_gain(result: dict[str, Any], style: str = "uniad") -> dict[str, Any] | None:

@@ -181,3 +181,27 @@ def test_train_cli_runs_future_supervision_resumes_and_refuses_another_recipe(sm
     assert f"resuming {out} at step 3/3" in again.stdout
     other = subprocess.run(cmd + ["--lr", "0.0005"], capture_output=True, text=True)
     assert other.returncode == 2 and "train_config.lr: 0.001 -> 0.0005" in other.stderr and "--fresh" in other.stderr
+
+
+def test_eval_pools_datasets_with_one_interval_over_every_scene(small_world, tmp_path):
+    """Several --data (held-out seeds): a result per dataset and one pooled over all their scenes."""
+    root, _ = small_world
+    twin = tmp_path / "twin"
+    shutil.copytree(root / "data", twin)  # the same scenes under another name: pooled, they count twice
+    out, md = tmp_path / "eval.json", tmp_path / "eval.md"
+    cli = [sys.executable, "-m", "resworld_cli", "eval", "--model-dir", str(root / "onnx"), "--split", "all"]
+    subprocess.run([*cli, "--data", str(root / "data"), "--data", str(twin), "--json", str(out), "--markdown", str(md)],
+                   check=True, capture_output=True, text=True)
+    result = json.loads(out.read_text())
+    one, two = (result["groups"][str(d)] for d in (root / "data", twin))
+    pooled = result["pooled"]
+    assert one["rows"] == two["rows"] and pooled["samples"] == 2 * one["samples"]
+    for a, b in zip(one["rows"], pooled["rows"]):
+        assert a["l2"] == pytest.approx(b["l2"]) and a["collision"] == pytest.approx(b["collision"])
+    for style in ("uniad", "vad"):
+        assert pooled["refinement"][style]["clusters"] == 2 * one["refinement"][style]["clusters"]
+        assert pooled["refinement"][style]["change_pct"] == pytest.approx(one["refinement"][style]["change_pct"])
+    assert md.read_text().count("\n| ") >= 3 and "| pooled |" in md.read_text()
+    # one dataset named twice is an error, not a double count
+    twice = subprocess.run([*cli, "--data", str(twin), "--data", str(twin)], capture_output=True, text=True)
+    assert twice.returncode == 2 and "names a dataset twice" in twice.stderr
