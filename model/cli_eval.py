@@ -3,8 +3,8 @@
 Runs a ``.safetensors`` checkpoint in PyTorch, or a directory with ``manifest.json``
 through onnxruntime (no torch needed then), and writes the table as JSON and
 Markdown: the model's final trajectory (``model``), its prior trajectory (``prior``,
-so the refinement's gain is in every table) and the constant-velocity and stationary
-baselines.
+so the refinement's gain is in every table) and the constant-velocity, ego-status MLP
+and stationary baselines.
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="val", help="train, val or all")
     parser.add_argument("--json", default=None, help="write the result here")
     parser.add_argument("--markdown", default=None, help="write the Markdown table here")
+    parser.add_argument("--ego-mlp", default="shipped", metavar="NPZ",
+                        help="the ego-status-only MLP baseline's weights (default: the shipped weights/ego_mlp.npz; none: no such row)")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (0 = default)")
 
@@ -51,6 +53,11 @@ def run(args: argparse.Namespace) -> int:
     if args.data is not None and len(set(args.data)) != len(args.data):
         print(f"resworld eval: --data names a dataset twice: {args.data}", file=sys.stderr)
         return 2
+    try:
+        baselines = _baselines(args.ego_mlp)
+    except (OSError, ValueError) as exc:  # a missing file, resworld_data.ego_mlp.EgoMLPFormatError
+        print(f"resworld eval: --ego-mlp: {exc}", file=sys.stderr)
+        return 2
     planner, config = load_planner(args.checkpoint or args.model_dir, args.threads)
     if args.nuscenes is not None:
         return _run_nuscenes(args, planner, config)
@@ -60,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                           wrap_yaw=config.get("can_bus_wrap_yaw", True), can_bus_rotation=config.get("can_bus_rotation", "quaternion"))
         for data in args.data
     }  # fmt: skip
-    result = evaluate_groups(planner, groups, args.batch_size)
+    result = evaluate_groups(planner, groups, args.batch_size, baselines)
     if len(groups) == 1:  # one dataset: its result, as before
         result = result["pooled"]
         table = markdown_table(result)
@@ -72,6 +79,16 @@ def run(args: argparse.Namespace) -> int:
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")
     return 0
+
+
+def _baselines(ego_mlp: str) -> dict:
+    """The baselines beside constant velocity and stationary: the ego MLP unless ``none``."""
+    if ego_mlp == "none":
+        return {}
+    from resworld_data.ego_mlp import EgoMLP
+
+    model = EgoMLP.load(None if ego_mlp == "shipped" else ego_mlp)
+    return {"ego_mlp": lambda sample: model.plan(sample["can_bus"], int(sample["command"]))}
 
 
 def _run_nuscenes(args: argparse.Namespace, planner, config) -> int:

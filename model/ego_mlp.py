@@ -16,7 +16,7 @@ can carry it as a sanity row (``docs/driving.md``).
   the cameras.
 * Weights: a ``.npz`` whose array names are the ``state_dict`` keys and whose
   ``meta`` entry is a UTF-8 JSON object (feature layout version, hidden sizes,
-  training seeds, validation L2). ``resworld_drive.ego_mlp.EgoMLP`` runs it with
+  training seeds, validation L2). ``resworld_data.ego_mlp.EgoMLP`` runs it with
   numpy alone.
 """
 

@@ -12,7 +12,8 @@ same JSON layout::
 L2 in metres, collision in %. Methods: ``model`` (the final, refined trajectory),
 ``prior`` (the same model's prior trajectory, so that the refinement's gain is in
 every table) and the baselines constant velocity from the CAN bus (current velocity
-held for 3 s) and stationary (all zeros). ``refinement`` (only with a prior) is the
+held for 3 s), any given (``ego_mlp``: the ego-status-only MLP, from the command line by
+default) and stationary (all zeros). ``refinement`` (only with a prior) is the
 final's change of average L2 against the prior with a 95 % paired bootstrap
 interval over scenes: the samples of one scene are not independent, so whole
 scenes are resampled (a sample without a ``scene`` is a cluster of its own).
@@ -33,6 +34,8 @@ from resworld_runtime.offline import INPUT_KEYS
 TRAJECTORY_KEYS = ("final_trajectory", "prior_trajectory")
 # batch of numpy inputs -> {"final_trajectory", "prior_trajectory"}; a bare array is the final trajectory alone
 Planner = Callable[[dict[str, np.ndarray]], "Mapping[str, np.ndarray] | np.ndarray"]
+# a baseline planner: one sample -> its (steps, 2) cumulative waypoints
+Baseline = Callable[[dict[str, Any]], np.ndarray]
 # method name of each trajectory in the tables
 METHOD_OF = {"final_trajectory": "model", "prior_trajectory": "prior"}
 # resamples of the refinement's bootstrap interval (seeded: the same samples give the same interval)
@@ -101,9 +104,10 @@ def trajectories(planner: Planner, batch: dict[str, np.ndarray]) -> dict[str, np
 class _Tally:
     """The metric sums of one set of samples: the planner's trajectories, the baselines, the paired averages."""
 
-    def __init__(self, with_planner: bool):
+    def __init__(self, with_planner: bool, baselines: Mapping[str, Baseline]):
         self.planned: dict[str, MetricAccumulator] = {"model": MetricAccumulator()} if with_planner else {}
-        self.baselines = {"constant_velocity": MetricAccumulator(), "stationary": MetricAccumulator()}
+        self.baseline_plans = {"constant_velocity": _constant_velocity, **baselines, "stationary": _stationary}
+        self.baselines = {name: MetricAccumulator() for name in self.baseline_plans}
         self.paired: list[tuple[Any, dict[str, tuple[float, float]]]] = []  # (cluster, style -> (final, prior) avg L2)
         self.samples = 0
 
@@ -118,8 +122,8 @@ class _Tally:
             averages = {style: (float(np.mean(list(getattr(final, f"l2_{style}").values()))),
                                 float(np.mean(list(getattr(prior, f"l2_{style}").values())))) for style in ("uniad", "vad")}
             self.paired.append((cluster, averages))
-        self.baselines["constant_velocity"].add(cumulative(constant_velocity_offsets(sample["can_bus"][0])), gt, occ)
-        self.baselines["stationary"].add(np.zeros_like(gt), gt, occ)
+        for name, plan in self.baseline_plans.items():
+            self.baselines[name].add(plan(sample), gt, occ)
         self.samples += 1
 
     def result(self) -> dict[str, Any]:
@@ -130,13 +134,27 @@ class _Tally:
         return result
 
 
-def evaluate(planner: Planner | None, samples: Sequence[dict[str, Any]], batch_size: int = 4) -> dict[str, Any]:
+def _constant_velocity(sample: dict[str, Any]) -> np.ndarray:
+    return cumulative(constant_velocity_offsets(sample["can_bus"][0]))
+
+
+def _stationary(sample: dict[str, Any]) -> np.ndarray:
+    return np.zeros((len(sample["gt_future"]), 2))
+
+
+def evaluate(planner: Planner | None, samples: Sequence[dict[str, Any]], batch_size: int = 4,
+             baselines: Mapping[str, Baseline] | None = None) -> dict[str, Any]:
     """Metrics of the planner (if any: its final and, when it gives one, its prior
-    trajectory) and the baselines over samples with a full future."""
-    return evaluate_groups(planner, {"": samples}, batch_size)["pooled"]
+    trajectory) and the baselines over samples with a full future.
+
+    ``baselines``: more planners of one sample each (name -> sample -> (steps, 2) cumulative
+    waypoints; e.g. the ego-status MLP), tabulated between constant velocity and stationary.
+    """
+    return evaluate_groups(planner, {"": samples}, batch_size, baselines)["pooled"]
 
 
-def evaluate_groups(planner: Planner | None, groups: Mapping[str, Sequence[dict[str, Any]]], batch_size: int = 4) -> dict[str, Any]:
+def evaluate_groups(planner: Planner | None, groups: Mapping[str, Sequence[dict[str, Any]]], batch_size: int = 4,
+                    baselines: Mapping[str, Baseline] | None = None) -> dict[str, Any]:
     """:func:`evaluate` of each group of samples (e.g. one held-out dataset seed each) and of all of them pooled.
 
     Returns ``{"groups": {name: result}, "pooled": result}``, each in :func:`evaluate`'s
@@ -144,8 +162,8 @@ def evaluate_groups(planner: Planner | None, groups: Mapping[str, Sequence[dict[
     (a scene is the pair (group, scene)), so it is one interval over all held-out scenes
     rather than an average of per-group intervals.
     """
-    pooled = _Tally(planner is not None)
-    tallies = {name: _Tally(planner is not None) for name in groups}
+    pooled = _Tally(planner is not None, baselines or {})
+    tallies = {name: _Tally(planner is not None, baselines or {}) for name in groups}
     for name, samples in groups.items():
         for chunk in _scored_chunks(samples, batch_size):
             preds = trajectories(planner, stack(chunk, INPUT_KEYS)) if planner is not None else {}
@@ -271,23 +289,26 @@ def markdown_table(result: dict[str, Any]) -> str:
 
 
 def markdown_groups(result: dict[str, Any]) -> str:
-    """:func:`evaluate_groups`' result: one line per group (the refinement and the collision
-    rates of the final and the prior), then the pooled table."""
+    """:func:`evaluate_groups`' result: one line per group (the refinement, the collision
+    rates of the final and the prior, the baselines' L2), then the pooled table."""
+    methods = [r["method"] for r in result["pooled"]["rows"] if r["style"] == "vad"]
+    baselines = [m for m in methods if m not in ("model", "prior", "stationary")]
     lines = [
-        "| data | samples | scenes | VAD L2 final | VAD L2 prior | change | 95 % interval | UniAD CR final | UniAD CR prior | CV VAD L2 |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| data | samples | scenes | VAD L2 final | VAD L2 prior | change | 95 % interval | UniAD CR final | UniAD CR prior | "
+        + " | ".join(f"{m} VAD L2" for m in baselines) + " |",
+        "|---|---|---|---|---|---|---|---|---|" + "---|" * len(baselines),
     ]
     for name, group in [*result["groups"].items(), ("pooled", result["pooled"])]:
         rows = {(r["method"], r["style"]): r for r in group["rows"]}
+        base = " | ".join(f"{rows[(m, 'vad')]['l2']['avg']:.3f}" for m in baselines)
         gain = refinement_gain(group, "vad")
-        cv = rows[("constant_velocity", "vad")]["l2"]["avg"]
         if gain is None:
-            lines.append(f"| {name} | {group['samples']} | - | - | - | - | - | - | - | {cv:.3f} |")
+            lines.append(f"| {name} | {group['samples']} | - | - | - | - | - | - | - | {base} |")
             continue
         low, high = gain.get("ci95_pct", (float("nan"), float("nan")))
         cr = [rows[(m, "uniad")]["collision"]["avg"] for m in ("model", "prior")]
         lines.append(f"| {name} | {group['samples']} | {gain.get('clusters', '-')} | {gain['final_l2_avg']:.3f} | {gain['prior_l2_avg']:.3f} | "
-                     f"{gain['change_pct']:+.1f} % | [{low:+.1f}, {high:+.1f}] % | {cr[0]:.2f} % | {cr[1]:.2f} % | {cv:.3f} |")
+                     f"{gain['change_pct']:+.1f} % | [{low:+.1f}, {high:+.1f}] % | {cr[0]:.2f} % | {cr[1]:.2f} % | {base} |")
     return "\n".join(lines) + "\n\nPooled over every group:\n\n" + markdown_table(result["pooled"])
 
 

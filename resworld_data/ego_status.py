@@ -6,7 +6,7 @@ the ego's own state and the driving command, no cameras. Its input is exactly th
 ego-status part of what the ResWorld head receives: the CAN-bus matrix (T = 3 frames,
 order [t, t-0.5 s, t-1.0 s], 18 values each, ``resworld.geometry.can_bus_matrix``)
 and the command. :func:`ego_features` turns that into one vector; training
-(``model.ego_mlp``) and numpy inference (``resworld_drive.ego_mlp``) both call it, so
+(``model.ego_mlp``) and numpy inference (``resworld_data.ego_mlp``) both call it, so
 the two cannot drift apart.
 
 What the rule keeps (``FEATURE_NAMES`` lists every entry):
@@ -49,7 +49,7 @@ from .world.dataset import default_frames_per_scene, scene_split
 from .world.scene import Scene
 
 FEATURE_VERSION = 1  # bump when FEATURE_NAMES or a scale changes: old weights then refuse to load
-# the weights file shared by the trainer (model.ego_mlp) and the numpy planner (resworld_drive.ego_mlp)
+# the weights file shared by the trainer (model.ego_mlp) and the numpy planner (resworld_data.ego_mlp)
 WEIGHTS_FORMAT = "resworld-ego-mlp"
 WEIGHTS_VERSION = 1  # of the file layout (array names, meta entry)
 WEIGHTS_META_KEY = "meta"  # the .npz entry holding the JSON metadata as UTF-8 bytes (uint8)

@@ -13,7 +13,7 @@ Sanity baselines (no service):
 
 * ``constant_velocity``: the current speed held along the current heading (NAVSIM's
   constant-velocity agent);
-* ``ego_mlp``: the ego-status MLP (AD-MLP; :mod:`resworld_drive.ego_mlp`) on the
+* ``ego_mlp``: the ego-status MLP (AD-MLP; :mod:`resworld_data.ego_mlp`) on the
   CAN-bus matrix built from the episode's own simulated history exactly as the
   service builds it;
 * ``reference``: the privileged reference planner (:mod:`resworld_drive.reference`).
@@ -347,7 +347,7 @@ class CanBusHistory:
 class EgoMLPPlanner:
     """The ego-status MLP (AD-MLP): CAN-bus matrix and command in, six waypoints out; no cameras.
 
-    ``model`` is a loaded :class:`resworld_drive.ego_mlp.EgoMLP` (anything with
+    ``model`` is a loaded :class:`resworld_data.ego_mlp.EgoMLP` (anything with
     ``plan(can_bus (T, 18), command) -> (6, 2)``); ``history`` says how the rows are
     chosen, as the service chooses them for the camera model.
     """
@@ -430,7 +430,7 @@ class PlannerFactory:
     def _load_ego_mlp(self) -> Any:
         with self._lock:  # loaded once, shared read-only by every worker's planner
             if self._ego_mlp is None:
-                from resworld_drive.ego_mlp import EgoMLP, default_weights_path
+                from resworld_data.ego_mlp import EgoMLP, default_weights_path
 
                 self._ego_mlp = EgoMLP.load(self.ego_mlp_path or default_weights_path())
             return self._ego_mlp

@@ -9,7 +9,7 @@ import pytest
 
 from resworld.geometry import can_bus_matrix, can_bus_row
 from resworld_data.ego_status import EGO_FEATURE_DIMS, FEATURE_VERSION
-from resworld_drive.ego_mlp import EgoMLP, EgoMLPFormatError, default_weights_path
+from resworld_data.ego_mlp import EgoMLP, EgoMLPFormatError, default_weights_path
 
 STRAIGHT = 2
 

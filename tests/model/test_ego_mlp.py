@@ -19,7 +19,7 @@ from resworld_data.ego_status import (
     ego_samples,
 )
 from resworld_data.world import RenderConfig, Scene, SynthDataset, write_dataset
-from resworld_drive.ego_mlp import EgoMLP
+from resworld_data.ego_mlp import EgoMLP
 
 
 @pytest.fixture(scope="module")

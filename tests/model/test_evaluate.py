@@ -57,10 +57,9 @@ def test_eval_cli_writes_the_documented_json(small_world, tmp_path):
         check=True, capture_output=True, text=True,
     )  # fmt: skip
     result = json.loads(out.read_text())
-    assert {(r["method"], r["style"]) for r in result["rows"]} == {
-        (m, s) for m in ("model", "prior", "constant_velocity", "stationary") for s in ("uniad", "vad")
-    }
-    assert [r["method"] for r in result["rows"]][::2] == ["model", "prior", "constant_velocity", "stationary"]
+    methods = ["model", "prior", "constant_velocity", "ego_mlp", "stationary"]  # the ego-status MLP by default
+    assert {(r["method"], r["style"]) for r in result["rows"]} == {(m, s) for m in methods for s in ("uniad", "vad")}
+    assert [r["method"] for r in result["rows"]][::2] == methods
     for row in result["rows"]:
         assert set(row["l2"]) == set(row["collision"]) == {"1s", "2s", "3s", "avg"}
         assert all(np.isfinite(v) and v >= 0 for v in row["l2"].values())

@@ -1,4 +1,4 @@
-"""The ego-status-only MLP baseline at drive time: numpy inference of ``weights/ego_mlp.npz``.
+"""The ego-status-only MLP baseline: numpy inference of ``weights/ego_mlp.npz`` (closed loop and open loop).
 
 The sanity row of the closed-loop benchmark (AD-MLP, Zhai et al. 2023; "Is Ego Status
 All You Need?", Li et al., CVPR 2024): a planner that sees the ego's CAN-bus history
@@ -33,7 +33,7 @@ from resworld_data.ego_status import (
     ego_features,
 )
 
-from .types import PLAN_STEPS
+from resworld_data.world.config import FUTURE_STEPS as PLAN_STEPS
 
 DEFAULT_WEIGHTS = Path("weights") / "ego_mlp.npz"  # relative to the repository root
 
