@@ -127,8 +127,9 @@ class Settings(BaseSettings):
     # --- the history store (docs/deploy.md)
     store_url: str | None = Field(
         None,
-        description="where session history lives: unset for this process's memory, or redis://host:port/db (Redis or Valkey) "
-        "shared by replicas",
+        description="where session history lives: unset for this process's memory, or a store shared by replicas: "
+        "redis://host:port/db (also rediss://, unix://, valkey://) for one Redis or Valkey server, "
+        "redis+cluster://host:port[,host:port...] (also rediss+cluster://) for a Redis or Valkey Cluster",
     )
     store_timeout_s: float = Field(0.5, gt=0, description="per store command; a slower store counts as down")
     store_retry_max_s: float = Field(10.0, gt=0, description="longest backoff between tries while the store is down")
@@ -173,10 +174,9 @@ class Settings(BaseSettings):
         if self.max_queue_size < self.max_batch_size:
             # a queue shorter than a batch could never fill one: refused rather than silently wasteful
             raise ValueError("max_queue_size must be >= max_batch_size")
-        if self.store_url is not None and self.store_url != "local":
-            scheme = self.store_url.split("://", 1)[0].lower()
-            if scheme not in ("redis", "rediss", "valkey", "valkeys"):
-                raise ValueError(f"store_url must be redis://host:port/db (Redis or Valkey), got {self.store_url!r}")
+        from service.store import check_store_url  # the store's own parser: one definition of a valid URL
+
+        check_store_url(self.store_url)
         if self.max_inflight_bytes < self.max_body_bytes:
             raise ValueError("max_inflight_bytes must be >= max_body_bytes (else a largest body could never be admitted)")
         if self.max_connections_per_client > self.max_connections:

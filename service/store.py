@@ -3,11 +3,12 @@
 One small interface, :class:`HistoryStore`, with two implementations picked by
 configuration (``store_url``): :class:`LocalHistoryStore` (the default: the process's
 own memory, nothing else to run) and :class:`RedisHistoryStore` (``redis://...``, also
-Valkey). A store answers three questions and takes two writes: which copy of a
-session it holds (:meth:`HistoryStore.head`: the copy's :class:`service.sessions.Stamp`,
-and the tombstone of a deleted one), the history of that copy, a commit of a new copy
-against the one the writer read (so that of two replicas racing on one session exactly
-one commits a step: :class:`StoreConflict`), and a delete that leaves a tombstone.
+Valkey; one server, or a cluster with ``redis+cluster://...``). A store answers three
+questions and takes two writes: which copy of a session it holds
+(:meth:`HistoryStore.head`: the copy's :class:`service.sessions.Stamp`, and the
+tombstone of a deleted one), the history of that copy, a commit of a new copy against
+the one the writer read (so that of two replicas racing on one session exactly one
+commits a step: :class:`StoreConflict`), and a delete that leaves a tombstone.
 What a replica makes of the answers (adopt, keep, repair, drop) is
 :mod:`service.replication`'s conflict policy.
 
@@ -15,15 +16,18 @@ What a store holds per session is what the replica caches (``docs/deploy.md``,
 "Store layout"): every cached frame as the engine's own lossless blob
 (:meth:`service.types.CachedFrame.to_bytes`), and the session's metadata (counters,
 dropped counts, the replay window). Keys carry the model hash, so a replica never
-reads another model's features.
+reads another model's features, and the session id as a Redis Cluster hash tag, so all of
+a session's keys live in one slot and its commit script runs on one node.
 """
 
 from __future__ import annotations
 
 import abc
 import asyncio
+import hashlib
 import json
 import secrets
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -165,6 +169,8 @@ class LocalHistoryStore(HistoryStore):
 # KEYS: meta, then the new blobs' keys. ARGV: expected lineage ('' for no copy),
 # expected version, ttl ms, the frames as JSON [[timestamp, new key or ""], ...] (oldest
 # first), the new lineage, the new version, then the metadata as field, value pairs.
+# On a cluster every key the scripts touch (the declared ones and the frame keys the
+# metadata lists) carries the session's hash tag: one slot, so one node runs it whole.
 _COMMIT = """
 local current = redis.call('HMGET', KEYS[1], 'lineage', 'version')
 local lineage, version = current[1] or '', tonumber(current[2] or '0')
@@ -217,6 +223,82 @@ return removed
 """
 
 
+# script -> its SHA1, the name EVALSHA calls it by (computed here: loading it with SCRIPT LOAD
+# would need every master of a cluster up, even for a session whose master is)
+_SHA = {script: hashlib.sha1(script.encode()).hexdigest() for script in (_COMMIT, _DELETE)}
+
+NODE_SCHEMES = ("redis", "rediss", "valkey", "valkeys", "unix")
+CLUSTER_SCHEMES = ("redis+cluster", "rediss+cluster", "valkey+cluster", "valkeys+cluster")
+STORE_URL_FORMS = (
+    "redis://host:port/db (also rediss://, unix:///path/to.sock, valkey://) for one server, "
+    "redis+cluster://host:port[,host:port...] (also rediss+cluster://, valkey+cluster://) for a cluster"
+)
+
+
+@dataclass(frozen=True)
+class ClusterAddress:
+    """A cluster store URL taken apart: ``redis+cluster://[user[:password]@]host:port[,host:port...][/0]``.
+
+    ``nodes``: the startup nodes, (host, port); any one that answers tells the client
+    the rest (masters, replicas, slot map). ``tls``: a ``rediss+`` / ``valkeys+`` scheme.
+    """
+
+    nodes: tuple[tuple[str, int], ...]
+    tls: bool = False
+    username: str | None = None
+    password: str | None = None
+
+
+def is_cluster_url(url: str) -> bool:
+    return url.split("://", 1)[0].lower() in CLUSTER_SCHEMES
+
+
+def parse_cluster_url(url: str) -> ClusterAddress:
+    """The parts of a cluster URL; ValueError naming what is wrong (the credentials are never quoted)."""
+    from urllib.parse import unquote
+
+    scheme, sep, rest = url.partition("://")
+    if scheme.lower() not in CLUSTER_SCHEMES or not sep:
+        raise ValueError(f"store_url: a cluster URL starts with one of {', '.join(s + '://' for s in CLUSTER_SCHEMES)}")
+    if "?" in rest or "#" in rest:
+        raise ValueError("store_url: a cluster URL takes no query or fragment (redis+cluster://host:port[,host:port...])")
+    userinfo, _, rest = rest.rpartition("@")
+    hosts, _, db = rest.partition("/")
+    if db not in ("", "0"):
+        raise ValueError(f"store_url: a cluster has one database, 0, not {db!r}: drop the /{db}")
+    nodes = []
+    for node in hosts.split(","):
+        if node.startswith("["):  # [IPv6]:port
+            host, bracket, port = node[1:].partition("]")
+            if not bracket or not port.startswith(":"):
+                raise ValueError(f"store_url: cluster node {node!r} is not [address]:port")
+            port = port[1:]
+        else:
+            host, _, port = node.rpartition(":")
+        if not host or not port:
+            raise ValueError(f"store_url: cluster node {node!r} is not host:port (every node needs both)")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"store_url: cluster node {node!r} has no TCP port (1 to 65535) after the colon")
+        nodes.append((host, int(port)))
+    username, _, password = userinfo.partition(":")
+    return ClusterAddress(
+        nodes=tuple(nodes),
+        tls=scheme.lower().startswith(("rediss", "valkeys")),
+        username=unquote(username) or None,
+        password=unquote(password) or None,
+    )
+
+
+def check_store_url(url: str | None) -> None:
+    """ValueError unless ``url`` names a store :func:`open_store` opens (None and ``local``: this process)."""
+    if url is None or url == "local":
+        return
+    if is_cluster_url(url):
+        parse_cluster_url(url)
+    elif url.split("://", 1)[0].lower() not in NODE_SCHEMES or "://" not in url:
+        raise ValueError(f"store_url: use {STORE_URL_FORMS}, or leave it unset; got {url.split('://', 1)[0]!r}")
+
+
 def frame_key(prefix: str, timestamp: float, token: str) -> str:
     return f"{prefix}:f:{timestamp!r}:{token}"
 
@@ -255,7 +337,8 @@ def decode_history(meta: dict[str, str], blobs: list[bytes | None]) -> History:
 
 
 class RedisHistoryStore(HistoryStore):
-    """Redis or Valkey (``redis://host:port/db``) through redis-py (hiredis parser).
+    """Redis or Valkey through redis-py (hiredis parser): one server (``redis://host:port/db``) or a
+    cluster (``redis+cluster://host:port[,host:port...]``, through redis-py's ``RedisCluster``).
 
     Commands run on redis-py's blocking client, one worker thread hop per call
     (``asyncio.to_thread``), not on its asyncio client: writing a 256 KiB frame blob
@@ -267,10 +350,23 @@ class RedisHistoryStore(HistoryStore):
     counters, the cached frames' timestamps and keys, dropped counts, the replay window),
     ``...:f:<timestamp>:<token>`` (one frame's blob) and ``...:deleted`` (the tombstone: the
     newest lineage a ``DELETE`` removed). Every key has the session TTL, refreshed by
-    each commit, so the store forgets idle sessions by itself.
+    each commit, so the store forgets idle sessions by itself. ``{<session id>}`` is a
+    Redis Cluster hash tag (a session id holds no braces): every key of a session hashes
+    to one slot, so on a cluster a commit's pipeline and script go to the one master that
+    owns the slot, and the script (version check, writes, TTLs, metadata, tombstone) stays
+    atomic there. ``resworld:<model hash>:epoch`` (no tag) is one key in one slot: while
+    its master is down and not yet replaced, the sweeper's epoch read fails as a store
+    that is down does (the replica backs off); the promoted replica holds the same epoch.
+
+    A cluster client never retries a command itself (``Retry`` with 0 retries): a commit
+    whose reply a failing master lost may have run, and sending it again would make the
+    writer lose the race to itself. The error is a :class:`StoreError` (the service
+    degrades), and the connection error has the client fetch a fresh slot map, so once a
+    replica is promoted the next command goes to it.
 
     Args:
-        url: ``redis://`` or ``rediss://`` URL.
+        url: a ``redis://``, ``rediss://`` or ``unix://`` URL, or ``redis+cluster://`` /
+            ``rediss+cluster://`` with one or more startup nodes (:func:`parse_cluster_url`).
         model_hash: the served model's hash (part of every key).
         ttl_s: how long an idle session's keys live.
         timeout_s: per-command socket timeout; a slower store counts as down.
@@ -282,14 +378,43 @@ class RedisHistoryStore(HistoryStore):
     def __init__(self, url: str, model_hash: str, ttl_s: float, timeout_s: float = 0.5):
         import redis
 
+        assert "{" not in model_hash and "}" not in model_hash, f"model hash {model_hash!r} would break the keys' hash tag"
         self.url = url
         self.ttl_ms = max(1, int(ttl_s * 1000))
         self.prefix = f"resworld:{model_hash}"
-        self._errors = (redis.RedisError, OSError)
-        self._client = redis.Redis.from_url(
-            url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s, retry_on_timeout=False, health_check_interval=0
-        )
-        self._sha: dict[str, str] = {}  # script -> sha, loaded on first use (a store that is down must not fail start-up)
+        self.cluster = parse_cluster_url(url) if is_cluster_url(url) else None
+        self._errors = (redis.RedisError, redis.exceptions.RedisClusterException, OSError)
+        self._timeout_s = timeout_s
+        self._client: Any = None
+        self._connecting = threading.Lock()
+        if self.cluster is None:
+            self._client = redis.Redis.from_url(
+                url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s, retry_on_timeout=False, health_check_interval=0
+            )
+
+    def _redis(self) -> Any:
+        """The client (worker thread). A cluster's is made at first use: making one asks a node for the
+        slot map, and a store that is down must not fail start-up."""
+        if self._client is None:
+            from redis.backoff import NoBackoff
+            from redis.cluster import ClusterNode, RedisCluster
+            from redis.retry import Retry
+
+            assert self.cluster is not None, "a single server's client is made in __init__"
+            with self._connecting:
+                if self._client is None:
+                    self._client = RedisCluster(
+                        startup_nodes=[ClusterNode(host, port) for host, port in self.cluster.nodes],
+                        require_full_coverage=False,  # a shard that is down fails its own sessions only
+                        retry=Retry(NoBackoff(), 0),
+                        ssl=self.cluster.tls,
+                        username=self.cluster.username,
+                        password=self.cluster.password,
+                        socket_timeout=self._timeout_s,
+                        socket_connect_timeout=self._timeout_s,
+                        health_check_interval=0,
+                    )
+        return self._client
 
     def _key(self, session_id: str) -> str:
         # {session id} is a Redis Cluster hash tag: all of a session's keys share one slot
@@ -302,14 +427,14 @@ class RedisHistoryStore(HistoryStore):
             raise StoreError(f"store {what} failed: {type(exc).__name__}: {exc}") from None
 
     async def ping(self) -> None:
-        await self._call("ping", self._client.ping)
+        await self._call("ping", lambda: self._redis().ping())
 
     async def epoch(self) -> str:
         return (await self._call("read", self._run_epoch)).decode()
 
     def _run_epoch(self) -> bytes:
         """One round trip (worker thread): the epoch key set if absent (the first replica's token wins), then read."""
-        pipe = self._client.pipeline(transaction=False)
+        pipe = self._redis().pipeline(transaction=False)
         pipe.set(self.prefix + ":epoch", secrets.token_hex(8), nx=True)
         pipe.get(self.prefix + ":epoch")
         return pipe.execute()[1]
@@ -322,7 +447,7 @@ class RedisHistoryStore(HistoryStore):
 
     def _run_head(self, key: str) -> list[Any]:
         """One round trip (worker thread): the copy's lineage and version, and the tombstone."""
-        pipe = self._client.pipeline(transaction=False)
+        pipe = self._redis().pipeline(transaction=False)
         pipe.hmget(key + ":meta", "lineage", "version")
         pipe.get(key + ":deleted")
         (lineage, version), tombstone = pipe.execute()
@@ -330,12 +455,12 @@ class RedisHistoryStore(HistoryStore):
 
     async def load(self, session_id: str) -> Stored | None:
         key = self._key(session_id)
-        raw = await self._call("read", self._client.hgetall, key + ":meta")
+        raw = await self._call("read", lambda: self._redis().hgetall(key + ":meta"))
         if not raw or b"lineage" not in raw:
             return None
         meta = {k.decode(): v.decode() for k, v in raw.items()}
         keys = [k for _, k in stored_frames(meta)]
-        blobs = await self._call("read", self._client.mget, keys) if keys else []
+        blobs = await self._call("read", lambda: self._redis().mget(keys)) if keys else []
         return Stored(decode_history(meta, blobs), Stamp(meta["lineage"], int(meta["version"])))
 
     async def commit(self, session_id: str, expected: Stamp | None, old: History, new: History, stamp: Stamp) -> None:
@@ -362,20 +487,21 @@ class RedisHistoryStore(HistoryStore):
             raise StoreConflict(session_id, expected, current)
 
     def _run_script(self, script: str, blobs: list[tuple[str, bytes]], keys: list[str], args: list[Any]) -> Any:
-        """One round trip (worker thread): the blobs' SETs and ``script`` in one pipeline."""
+        """One round trip (worker thread): the blobs' SETs and ``script`` (by its SHA1) in one pipeline;
+        a server that lacks the script (new, restarted, a promoted replica) gets its text once."""
         import redis
 
         for attempt in (0, 1):
-            if script not in self._sha:
-                self._sha[script] = self._client.script_load(script)
-            pipe = self._client.pipeline(transaction=False)
+            pipe = self._redis().pipeline(transaction=False)
             for k, blob in blobs:
                 pipe.set(k, blob, px=self.ttl_ms)
-            pipe.execute_command("EVALSHA", self._sha[script], len(keys), *keys, *args)
+            if attempt == 0:
+                pipe.execute_command("EVALSHA", _SHA[script], len(keys), *keys, *args)
+            else:
+                pipe.execute_command("EVAL", script, len(keys), *keys, *args)  # which also caches it there
             results = pipe.execute(raise_on_error=False)
             outcome = results[-1]
             if isinstance(outcome, redis.exceptions.NoScriptError) and attempt == 0:
-                self._sha.pop(script)  # the store restarted (scripts are not persisted): load it again
                 continue
             for r in results:
                 if isinstance(r, Exception):
@@ -390,17 +516,21 @@ class RedisHistoryStore(HistoryStore):
         return bool(removed)
 
     async def close(self) -> None:
-        await asyncio.to_thread(self._client.close)
+        if self._client is not None:
+            await asyncio.to_thread(self._client.close)
 
 
 def open_store(url: str | None, model_hash: str, ttl_s: float, timeout_s: float) -> HistoryStore:
-    """The store ``url`` names: None or ``local`` for this process, ``redis://`` / ``rediss://`` / ``valkey://``."""
+    """The store ``url`` names: None or ``local`` for this process; ``redis://`` / ``rediss://`` /
+    ``unix://`` / ``valkey://`` for one server; ``redis+cluster://host:port[,host:port...]`` (also
+    ``rediss+cluster://``, ``valkey+cluster://``) for a Redis or Valkey Cluster."""
+    check_store_url(url)
     if url is None or url == "local":
         return LocalHistoryStore()
-    scheme = url.split("://", 1)[0].lower()
-    if scheme in ("redis", "rediss", "valkey", "valkeys"):
-        return RedisHistoryStore(url.replace("valkey", "redis", 1), model_hash, ttl_s, timeout_s)
-    raise ValueError(f"store_url {url!r}: use redis://host:port/db (Redis or Valkey), or leave it unset")
+    scheme, rest = url.split("://", 1)
+    if scheme.lower().startswith("valkey"):
+        url = scheme.lower().replace("valkey", "redis", 1) + "://" + rest
+    return RedisHistoryStore(url, model_hash, ttl_s, timeout_s)
 
 
 @dataclass
@@ -431,6 +561,7 @@ class StoreHealth:
 
 
 __all__ = [
+    "ClusterAddress",
     "Head",
     "HistoryStore",
     "LocalHistoryStore",
@@ -439,5 +570,7 @@ __all__ = [
     "StoreError",
     "StoreHealth",
     "Stored",
+    "check_store_url",
     "open_store",
+    "parse_cluster_url",
 ]
