@@ -25,7 +25,8 @@ RUN pip install --no-cache-dir '.[serve]' \
  && useradd --create-home --uid 10001 resworld
 ARG MODEL_DIR=weights/tiny-export
 COPY --chown=resworld:resworld ${MODEL_DIR} /model
-USER resworld
+# numeric, so Kubernetes can check runAsNonRoot without a runAsUser
+USER 10001:10001
 ENV RESWORLD_MODEL_DIR=/model RESWORLD_HOST=0.0.0.0 RESWORLD_PORT=8000
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \

@@ -134,7 +134,7 @@ def test_runtime_stage_serves_the_exported_model_as_a_non_root_user():
     model_dir = ROOT / _args(runtime)["MODEL_DIR"]
     assert any(line.startswith("COPY") and line.endswith("${MODEL_DIR} /model") for line in runtime)
     assert (model_dir / "manifest.json").is_file() and not list(model_dir.glob("*.safetensors"))
-    assert "USER resworld" in text and "'.[serve]'" in text
+    assert "USER 10001:10001" in text and "'.[serve]'" in text
     assert _env(runtime)["RESWORLD_MODEL_DIR"] == "/model"
 
 

@@ -26,7 +26,7 @@ def test_serve_extra_and_runtime_image_have_no_torch():
     stage = (ROOT / "Dockerfile").read_text().split("AS runtime", 1)[1]
     runtime = "\n".join(line for line in stage.splitlines() if not line.lstrip().startswith("#"))  # instructions, not comments
     assert "'.[serve]'" in runtime and "torch" not in runtime.split("find_spec")[0]
-    assert "USER resworld" in runtime and "HEALTHCHECK" in runtime and "${MODEL_DIR} /model" in runtime
+    assert "USER 10001:10001" in runtime and "HEALTHCHECK" in runtime and "${MODEL_DIR} /model" in runtime
 
 
 def test_make_serve_installs_no_torch_and_exports_nothing():
