@@ -192,6 +192,8 @@ class SharedReplication(Replication):
                 self.sessions.replace(s, stored.history, stored.stamp)
                 s.dirty = False
                 return v
+            if s.stamp is None:  # gone between the two reads, and nothing here either: the session starts afresh
+                return "current"
             head, v = Head(None, head.tombstone), "repair"  # gone between the two reads: this copy is the one to keep
         if v == "deleted":
             self.sessions.replace(s, History(), None)

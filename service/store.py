@@ -320,18 +320,30 @@ def encode_meta(history: History) -> dict[str, str]:
 
 
 def decode_history(meta: dict[str, str], blobs: list[bytes | None]) -> History:
-    """The inverse of :func:`encode_meta` plus the frames' blobs (in :func:`stored_frames` order)."""
+    """The inverse of :func:`encode_meta` plus the frames' blobs (in :func:`stored_frames` order).
+
+    A frame whose blob is gone (evicted under ``maxmemory``, expired ahead of its metadata)
+    is left out: the session's history is the frames the store still has, which the
+    planner treats as any gap in the history (stand-ins, reported in the reply), and the
+    copy's stamp is unchanged, so the next commit against it replaces the whole copy. A
+    missing frame is not a store failure: every other session goes on being read.
+    """
     from service.schemas import FrameResult
 
-    if any(b is None for b in blobs):
-        raise StoreError("a cached frame of the session expired or vanished from the store")
-    entries = tuple(CachedFrame.from_bytes(b) for b in blobs)  # type: ignore[arg-type]
+    entries, dropped, gone = [], [], 0
+    for blob, count in zip(blobs, json.loads(meta["dropped"]), strict=True):
+        if blob is None:  # counted as dropped before the next frame that is still there
+            gone += count + 1
+            continue
+        entries.append(CachedFrame.from_bytes(blob))
+        dropped.append(count + gone)
+        gone = 0
     replays = tuple(Replay(float(t), d, FrameResult.model_validate_json(r)) for t, d, r in json.loads(meta["replays"]))
     return History(
-        entries=entries,
+        entries=tuple(entries),
         frames_seen=int(meta["frames_seen"]),
         resets=int(meta["resets"]),
-        dropped=tuple(json.loads(meta["dropped"])),
+        dropped=tuple(dropped),
         replays=replays,
     )
 

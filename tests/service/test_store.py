@@ -491,3 +491,42 @@ def test_a_write_through_repairs_a_store_that_lost_the_copy_but_never_rolls_one_
     assert run(store.head("w")) == Head(None, ahead.lineage)
     run(store.close())
     redis_cli(redis_server, "FLUSHALL")
+
+
+def test_a_frame_gone_from_the_store_leaves_the_rest_of_the_session(redis_server, run):
+    """An evicted frame blob (maxmemory) costs that frame only: no StoreError, the same stamp, and the
+    next commit against it writes the whole copy again."""
+    store = RedisHistoryStore(redis_server.url, "evicted", ttl_s=60)
+    h1 = grow(History(), [0.0, 0.5, 1.0])
+    run(store.commit("s", None, History(), h1, L1))
+    middle = next(k for k in redis_cli(redis_server, "--scan", "--pattern", "resworld:evicted:*:f:*").split() if ":f:0.5:" in k)
+    redis_cli(redis_server, "DEL", middle)
+    stored = run(store.load("s"))
+    assert stored.stamp == L1 and [e.timestamp for e in stored.history.entries] == [0.0, 1.0]
+    assert stored.history.dropped == (0, 1)  # the frame before 1.0 counts as dropped
+    h2 = grow(stored.history, [1.5])
+    run(store.commit("s", L1, stored.history, h2, L2))
+    assert run(store.load("s")).history.digest() == h2.digest()
+
+
+def test_a_session_gone_between_head_and_load_starts_afresh_on_a_replica_without_it(run):
+    """The store's copy expires (or is deleted) between the connector's two reads, and this replica has
+    no copy of its own: nothing to adopt, nothing to repair, no error."""
+    from service.metrics import Metrics
+    from service.replication import connect
+    from service.sessions import SessionState, SessionStore
+
+    class Vanishing(LocalHistoryStore):
+        shared = True
+
+        async def head(self, session_id: str) -> Head:
+            return Head(L2)  # a copy is there when asked about ...
+
+        async def load(self, session_id: str):
+            return None  # ... and gone when loaded
+
+    sessions = SessionStore(10, ttl_s=600)
+    replication = connect(Vanishing(), sessions, Metrics(2), retry_max_s=1.0, retry_after_s=1)
+    s = SessionState("gone", 0.0, 0.0)
+    assert run(replication.sync(s)) == "none"
+    assert s.stamp is None and not s.history.entries and replication.degraded() is None
