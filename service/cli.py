@@ -90,7 +90,7 @@ def uvicorn_options(settings: "Settings") -> dict[str, Any]:
         # h11 bounds an incomplete head itself; the protocol bounds a complete one
         "h11_max_incomplete_event_size": settings.max_header_bytes,
         "timeout_keep_alive": settings.keep_alive_timeout_s,
-        "timeout_graceful_shutdown": 10,
+        "timeout_graceful_shutdown": settings.drain_s,
     }
 
 

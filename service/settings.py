@@ -62,6 +62,11 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(
         30.0, gt=0, description="one deadline per request, from its arrival: body, decode, session lock and inference"
     )
+    drain_timeout_s: float | None = Field(
+        None, gt=0,
+        description="after SIGTERM: how long requests in progress may finish before the process exits (websockets are "
+        "closed with 1012 at once); unset: request_timeout_s + 5 s, so no request admitted before the signal is cut",
+    )
     body_timeout_s: float = Field(
         10.0, gt=0, description="a request body not fully received this long after arrival gets 408 and its connection is closed"
     )
@@ -171,6 +176,8 @@ class Settings(BaseSettings):
         stray = [p for p in self.provider_options if p not in self.providers]
         if stray:
             raise ValueError(f"provider_options: {stray} are not in providers {self.providers}")
+        if self.drain_timeout_s is not None and self.drain_timeout_s < self.request_timeout_s:
+            raise ValueError("drain_timeout_s must be >= request_timeout_s (else a shutdown cuts requests it admitted)")
         if self.max_queue_size < self.max_batch_size:
             # a queue shorter than a batch could never fill one: refused rather than silently wasteful
             raise ValueError("max_queue_size must be >= max_batch_size")
@@ -182,3 +189,8 @@ class Settings(BaseSettings):
         if self.max_connections_per_client > self.max_connections:
             raise ValueError("max_connections_per_client must be <= max_connections")
         return self
+
+    @property
+    def drain_s(self) -> float:
+        """The graceful-shutdown budget: ``drain_timeout_s``, or the request deadline plus 5 s."""
+        return self.request_timeout_s + 5.0 if self.drain_timeout_s is None else self.drain_timeout_s

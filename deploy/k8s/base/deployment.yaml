@@ -27,9 +27,10 @@ spec:
         app.kubernetes.io/name: resworld-serve
         app.kubernetes.io/component: replica
     spec:
-      # preStop sleep (10 s: the proxies drop the endpoint) + uvicorn's graceful shutdown
-      # after SIGTERM (10 s: requests in progress finish, websockets get 1012) + margin
-      terminationGracePeriodSeconds: 30
+      # preStop sleep (10 s: the proxies drop the endpoint) + the service's drain after
+      # SIGTERM (drain_timeout_s, by default the 30 s request deadline + 5 s: requests in
+      # progress finish, websockets get 1012 at once) + margin
+      terminationGracePeriodSeconds: 50
       automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
