@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from resworld_data.world import RenderConfig, WorldConfig
+from resworld_data.world.config import WORLD_PRESETS
 
 from . import scoring
 from .episode import EpisodeConfig, run_episode, run_pdm
@@ -225,6 +226,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--model-dir", type=Path, help="an exported model, served in this process")
     parser.add_argument("--scenes", type=int, required=True, help="episodes (one synthetic scene each)")
     parser.add_argument("--seed", type=int, required=True, help="scene i is seeded (seed, i); 0 is the training data")
+    parser.add_argument("--world", choices=sorted(WORLD_PRESETS), default="default",
+                        help="the synthetic world: default, or dynamic (crossing pedestrians, pull-outs, cut-ins, braking leaders)")
     parser.add_argument("--agents", choices=MODES, default="non-reactive", help="closed-loop agents (default non-reactive)")
     parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)} (default all)")
     parser.add_argument("--budget-ms", type=float, default=1000.0, help="planner time per call (nuPlan: 1000 ms)")
@@ -245,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = DriveConfig(scenes=args.scenes, seed=args.seed, methods=parse_methods(args.methods), agents=args.agents,
                              budget_ms=args.budget_ms, workers=args.workers, pdm_every=args.pdm_every,
-                             timeout_s=args.timeout_s, route_length_m=args.route_length_m)
+                             timeout_s=args.timeout_s, route_length_m=args.route_length_m, world=WORLD_PRESETS[args.world]())
         target = None
         if args.url is not None or args.model_dir is not None:
             target = ServiceTarget(url=args.url, model_dir=args.model_dir, api_key=args.api_key,

@@ -33,6 +33,13 @@ From one ``resworld_data.world.Scene`` and an :class:`EpisodeSpec`:
   at rest), buildings (static objects, kind 2: what a car leaving the road hits) and
   pedestrians (kind 1, closed form in time) are the same in both modes. Agent order:
   moving vehicles (fleet 1 ...), parked cars, pedestrians, buildings.
+* **Scenario events** (``WorldConfig.events``, e.g. ``WorldConfig.dynamic()``): the
+  event vehicles are moving vehicles, the crossing pedestrians pedestrians (kind 1,
+  after the sidewalk ones). In both modes every event starts when it did in the
+  logged run (a pull-out stands until then, a cut-in changes lane then, a hard brake
+  brakes then) and the crossing pedestrians walk as logged; in the reactive mode the
+  IDM traffic stops for them (``traffic.accelerations``' walkers) and the rest of
+  its motion reacts to the simulated ego as above.
 
 Times: episode time 0 is the start tick; the world runs at 12 Hz ticks and is read at
 any time by integrating a tick's IDM acceleration over the fraction of the tick, which
@@ -282,11 +289,13 @@ class Traffic:
         self.warmup_ticks = int(round(scene.config.warmup_s * TICK_RATE_HZ))
         self._parked = (scene.parked.centre, scene.parked.heading, scene.parked.size[:, 0])
         n_moving = len(scene.fleet.routes) - 1
+        self.events = scene.events
+        crossing_size = np.zeros((0, 3)) if self.events is None else self.events.plan.crossings.size
         self.kind = np.concatenate([np.full(n_moving + len(scene.parked), KIND_VEHICLE),
-                                    np.full(len(scene.pedestrians.speed), KIND_PEDESTRIAN),
+                                    np.full(len(scene.pedestrians.speed) + len(crossing_size), KIND_PEDESTRIAN),
                                     np.full(len(scene.buildings), KIND_STATIC)]).astype(np.int8)
         self.size = np.concatenate([scene.fleet.size[1:, :2], scene.parked.size[:, :2], scene.pedestrians.size[:, :2],
-                                    scene.buildings.size[:, :2]])
+                                    crossing_size[:, :2], scene.buildings.size[:, :2]])
         # per 12 Hz tick from the start: arc length, speed, IDM acceleration of the moving fleet (vehicle 0 = ego)
         log = scene.log
         self._s: list[np.ndarray] = [log.s[start_tick].copy()]
@@ -321,10 +330,18 @@ class Traffic:
             centre = box_centre(ego, self.vehicle)
             self._ego_route_s = project_onto(fleet.routes[0].xy, centre, self._ego_route_s)
             s[0], v[0] = self._ego_route_s, ego.speed
-            pos, head = fleet.pose(s)
+            if self.events is None:
+                pos, head = fleet.pose(s)
+                offset, walkers = None, None
+            else:
+                tick = min(self.start_tick + k, self.scene.num_ticks - 1)
+                pos, head = self.events.pose(fleet, s, v, self.start_tick + k)
+                offset, walkers = self.events.offset(len(s), self.start_tick + k), self.events.walkers(tick)
             pos[0], head[0] = centre, ego.heading
             acc = accelerations(fleet, self.scene.lights, self._parked, s, v, float(self.signal_time(tick_t)),
-                                pose=(pos, head))
+                                pose=(pos, head), offset=offset, walkers=walkers)
+            if self.events is not None:
+                acc = self.events.control(fleet, self.start_tick + k, s, v, acc)
             self._a.append(acc)
             s_next, v_next = ballistic(s, v, acc, 1.0 / TICK_RATE_HZ)
             self._s.append(s_next)
@@ -345,23 +362,43 @@ class Traffic:
         moving vehicles, parked cars, pedestrians, buildings)."""
         scene = self.scene
         s, v = self._fleet_at(t)
-        xy, heading = scene.fleet.pose(s)
+        xy, heading = self._fleet_pose(s, v, t)
         ped_xy, ped_heading = scene.pedestrians.trajectories(scene.road_map, np.atleast_1d(self.signal_time(t)))
-        centres = np.concatenate([xy[1:], scene.parked.centre, ped_xy[0], scene.buildings.centre])
-        headings = np.concatenate([heading[1:], scene.parked.heading, ped_heading[0], scene.buildings.heading])
-        speed = np.concatenate([v[1:], np.zeros(len(scene.parked)), np.abs(scene.pedestrians.speed),
+        c_xy, c_heading, c_speed = self._crossings(t)
+        centres = np.concatenate([xy[1:], scene.parked.centre, ped_xy[0], c_xy, scene.buildings.centre])
+        headings = np.concatenate([heading[1:], scene.parked.heading, ped_heading[0], c_heading,
+                                   scene.buildings.heading])
+        speed = np.concatenate([v[1:], np.zeros(len(scene.parked)), np.abs(scene.pedestrians.speed), c_speed,
                                 np.zeros(len(scene.buildings))])
         return np.concatenate([centres, self.size, headings[:, None]], axis=1), speed
+
+    def _fleet_pose(self, s: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.events is None:
+            return self.scene.fleet.pose(s)
+        return self.events.pose(self.scene.fleet, s, v, self.start_tick + t * TICK_RATE_HZ)
+
+    def _crossings(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centres (Q, 2), headings (Q,) and speeds (Q,) of the crossing pedestrians at ``t``."""
+        if self.events is None:
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        crossings = self.events.plan.crossings
+        tick = self.start_tick + t * TICK_RATE_HZ
+        k = np.floor(tick)
+        walked = self.events.progress(k + 1) - self.events.progress(k)  # metres in the tick around t
+        return crossings.xy(self.events.progress(tick)), crossings.heading, np.abs(walked) * TICK_RATE_HZ
 
     def render_boxes(self, t: float) -> Boxes:
         """Every box the cameras see at ``t`` (buildings, parked, moving vehicles but the ego, pedestrians)."""
         scene = self.scene
-        s, _ = self._fleet_at(t)
-        xy, heading = scene.fleet.pose(s)
+        s, v = self._fleet_at(t)
+        xy, heading = self._fleet_pose(s, v, t)
         moving = Boxes(xy[1:], heading[1:], scene.fleet.size[1:], scene.fleet_colours[1:],
                        np.full(len(heading) - 1, STYLE_VEHICLE, dtype=np.int8))
         ped_xy, ped_heading = scene.pedestrians.trajectories(scene.road_map, np.atleast_1d(self.signal_time(t)))
-        return Boxes.concat([scene.buildings, scene.parked, moving, scene.pedestrians.boxes(ped_xy[0], ped_heading[0])])
+        parts = [scene.buildings, scene.parked, moving, scene.pedestrians.boxes(ped_xy[0], ped_heading[0])]
+        if self.events is not None:
+            parts.append(self.events.crossing_boxes(self.start_tick + t * TICK_RATE_HZ))
+        return Boxes.concat(parts)
 
 
 def _interpolate(a: EgoState, b: EgoState, w: float) -> EgoState:

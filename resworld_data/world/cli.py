@@ -10,7 +10,7 @@ import argparse
 import sys
 import time
 
-from .config import RenderConfig, WorldConfig
+from .config import WORLD_PRESETS, RenderConfig, WorldConfig
 from .dataset import IMAGE_EXTENSIONS, default_frames_per_scene, write_dataset
 
 # --frame-rate-hz -> the world's stream (config.RATES): keyframes every 0.5 s, or every 1/12 s tick
@@ -47,7 +47,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="2: a keyframe every 0.5 s; 12: every 1/12 s of the same scenes (default 2)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="share of scenes (the last ones) in val")
     parser.add_argument("--no-depth", action="store_true", help="do not write depth maps")
+    parser.add_argument("--world", choices=sorted(WORLD_PRESETS), default="default",
+                        help="default: WorldConfig(); dynamic: WorldConfig.dynamic(), with crossing pedestrians, "
+                             "pull-outs, cut-ins and hard-braking leaders (docs/synthetic-world.md)")
     parser.add_argument("--quiet", action="store_true")
+
+
+def _summary(shares: dict) -> str:
+    """One line: each event's share of the frames written in which it is active."""
+    parts = ", ".join(f"{k} {100 * v:.1f}%" for k, v in shares["active_share"].items())
+    return f"events active in frames: {parts} (of {shares['frames']} frames)"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,12 +75,15 @@ def run(args: argparse.Namespace) -> int:
     frames = args.frames_per_scene or default_frames_per_scene(rate)
     start = time.perf_counter()
     log = None if args.quiet else (lambda line: print(f"[{time.perf_counter() - start:7.1f}s] {line}", flush=True))
-    write_dataset(
+    world: WorldConfig = WORLD_PRESETS[args.world]()
+    index = write_dataset(
         args.out, args.scenes, args.seed, frames_per_scene=frames, rate=rate, render=render,
-        world=WorldConfig(), image_format=args.image_format, jpeg_quality=args.jpeg_quality,
+        world=world, image_format=args.image_format, jpeg_quality=args.jpeg_quality,
         val_fraction=args.val_fraction, write_depth=not args.no_depth, progress=log,
     )
     if not args.quiet:
         print(f"wrote {args.scenes} scenes x {frames} frames ({args.frame_rate_hz:g} Hz, {args.height}x{args.width}, "
               f"{args.image_format}) to {args.out} in {time.perf_counter() - start:.1f}s")
+        if "event_shares" in index:
+            print(_summary(index["event_shares"]))
     return 0

@@ -32,6 +32,48 @@ def ticks_per_frame(rate: str) -> int:
 
 
 @dataclass(frozen=True)
+class EventConfig:
+    """Scenario events that make the ego's future depend on how others move (opt-in).
+
+    All rates are 0 by default: a ``WorldConfig()`` has no events and produces the
+    world it always did. ``EventConfig.dynamic()`` is the preset of
+    ``WorldConfig.dynamic()`` (``resworld synth --world dynamic``). Events are placed
+    along the ego's route for the first ``horizon_s`` seconds of the scene, each from
+    a random stream of its own under the scene's seed (``events.py``).
+    """
+
+    crosswalk_p: float = 0.0  # share of the crosswalks on the ego's route where a pedestrian crosses
+    jaywalk_per_km: float = 0.0  # pedestrians crossing mid-block, per km of the ego's route
+    pull_out_per_km: float = 0.0  # vehicles leaving the parking shoulder ahead of the ego, per km of route
+    cut_in_per_min: float = 0.0  # vehicles changing from the next lane in front of the ego, per minute
+    hard_brake_per_min: float = 0.0  # the ego's leader brakes hard, per minute of following a moving leader
+
+    crossing_speed_mps: tuple[float, float] = (1.1, 1.7)  # walking speed of a crossing pedestrian
+    # the pedestrian steps into the ego's lane this long before the ego, at its speed then, would get there
+    crossing_lead_s: tuple[float, float] = (-0.5, 1.5)
+    far_side_fraction: float = 0.3  # crossings that start from the far curb (opposite lanes first)
+    pull_out_lead_s: tuple[float, float] = (1.5, 3.5)  # ego's time to the parked vehicle when it starts
+    pull_out_duration_s: tuple[float, float] = (2.5, 4.0)  # shoulder to lane centre
+    cut_in_gap_m: tuple[float, float] = (3.0, 12.0)  # bumper gap ahead of the ego when the lane change starts
+    cut_in_duration_s: tuple[float, float] = (1.5, 3.0)  # next lane centre to the ego's lane centre
+    cut_in_slower_mps: tuple[float, float] = (0.5, 2.0)  # how much slower than the ego's desired speed it drives
+    hard_brake_decel_mps2: tuple[float, float] = (4.5, 7.0)
+    hard_brake_duration_s: tuple[float, float] = (1.0, 2.2)
+    horizon_s: float = 30.0  # events are placed for this much of the scene (any length: the same events)
+
+    @property
+    def enabled(self) -> bool:
+        return any(r > 0 for r in (self.crosswalk_p, self.jaywalk_per_km, self.pull_out_per_km,
+                                   self.cut_in_per_min, self.hard_brake_per_min))
+
+    @classmethod
+    def dynamic(cls) -> "EventConfig":
+        """The event rates of ``WorldConfig.dynamic()``."""
+        return cls(crosswalk_p=0.3, jaywalk_per_km=15.0, pull_out_per_km=50.0, cut_in_per_min=4.0,
+                   hard_brake_per_min=30.0)
+
+
+@dataclass(frozen=True)
 class WorldConfig:
     """Road network, traffic and scene population.
 
@@ -63,6 +105,18 @@ class WorldConfig:
     green_s: tuple[float, float] = (8.0, 14.0)  # green time per direction pair
     clearance_s: float = 3.0  # all-red time between the two phases
     warmup_s: float = 6.0  # traffic runs this long before the scene starts
+
+    events: EventConfig = field(default_factory=EventConfig)  # none by default
+
+    def __post_init__(self) -> None:
+        if isinstance(self.events, dict):  # as ``index.json`` stores it
+            fields = {k: tuple(v) if isinstance(v, list) else v for k, v in self.events.items()}
+            object.__setattr__(self, "events", EventConfig(**fields))
+
+    @classmethod
+    def dynamic(cls, **overrides: object) -> "WorldConfig":
+        """The default world with every scenario event on (``EventConfig.dynamic()``)."""
+        return cls(**{"events": EventConfig.dynamic(), **overrides})  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -112,3 +166,7 @@ class RenderConfig:
     def __post_init__(self) -> None:
         if self.height < 2 or self.width < 2:
             raise ValueError(f"image size must be at least 2x2, got {self.height}x{self.width}")
+
+
+# Named worlds (``resworld synth --world``, the timing and event-report scripts).
+WORLD_PRESETS = {"default": WorldConfig, "dynamic": WorldConfig.dynamic}

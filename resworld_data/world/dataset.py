@@ -30,7 +30,7 @@ import numpy as np
 from resworld.geometry import can_bus_matrix, can_bus_row, cameras_to_current
 
 from .config import KEYFRAME_INTERVAL_S, TICK_RATE_HZ, RenderConfig, WorldConfig, ticks_per_frame
-from .scene import Frame, Scene
+from .scene import Frame, Scene, scene_occurrences
 
 FORMAT = "resworld-synth"
 FORMAT_VERSION = 1
@@ -139,8 +139,11 @@ def write_dataset(
     ext = IMAGE_EXTENSIONS[image_format]
     splits = scene_split(num_scenes, val_fraction)
 
+    from .event_report import EventShares, scene_shares  # the report reads scenes; scenes need no report
+
     scenes = []
     camera_names: tuple[str, ...] = ()
+    shares = EventShares()
     for i in range(num_scenes):
         scene_id = f"scene-{i:04d}"
         scene = Scene.generate((seed, i), world, duration_s, scene_id=scene_id)
@@ -166,15 +169,23 @@ def write_dataset(
         if depth is not None:
             depth.close()
         save_npz(sdir / "arrays.npz", _stack_frames(per_frame))
-        _write_json(sdir / "scene.json", {
+        scene_meta = {
             "scene_id": scene_id, "seed": [seed, i], "split": splits[i], "rate": rate,
             "frame_interval_s": step / TICK_RATE_HZ, "camera_names": list(camera_names), "frames": frames_meta,
-        })
+        }
+        if scene.events is not None:
+            shares.add(scene_shares(scene, rate))
+            scene_meta["events"] = [{"kind": o.name, "agent_id": o.agent, "first_tick": o.first_tick,
+                                     "last_tick": o.last_tick} for o in scene_occurrences(scene)]
+        _write_json(sdir / "scene.json", scene_meta)
         scenes.append({"scene_id": scene_id, "dir": scene_id, "seed": [seed, i], "split": splits[i],
                        "num_frames": len(frames_meta)})
         if progress is not None:
             progress(f"{scene_id}: {len(frames_meta)} frames ({splits[i]})")
 
+    world_config = asdict(world)
+    if not world.events.enabled:
+        del world_config["events"]  # a world without events is described as it always was
     index = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
@@ -193,12 +204,14 @@ def write_dataset(
         "has_depth": write_depth,
         "depth": "float16 metres along camera z, 0 = sky",
         "camera_names": list(camera_names),
-        "world_config": asdict(world),
+        "world_config": world_config,
         "render_config": asdict(render),
         "val_fraction": val_fraction,
         "splits": {name: [s["scene_id"] for s in scenes if s["split"] == name] for name in ("train", "val")},
         "scenes": scenes,
     }
+    if world.events.enabled:
+        index["event_shares"] = shares.shares()  # event_report.py's counts over these scenes
     _write_json(root / "index.json", index)
     return index
 
@@ -210,12 +223,13 @@ def _stack_frames(frames: list[Frame]) -> dict[str, np.ndarray]:
     boxes = np.zeros((num, 6, a_max, 5))
     valid = np.zeros((num, 6, a_max), dtype=bool)
     now = np.zeros((num, a_max, 5))
+    velocity = np.zeros((num, a_max, 2))
     cls = np.full((num, a_max), -1, dtype=np.int8)
     ids = np.full((num, a_max), -1, dtype=np.int32)
     for i, f in enumerate(frames):
         a = len(f.agent_ids)
         boxes[i, :, :a], valid[i, :, :a], now[i, :a] = f.agent_boxes, f.agent_valid, f.agent_boxes_now
-        cls[i, :a], ids[i, :a] = f.agent_class, f.agent_ids
+        cls[i, :a], ids[i, :a], velocity[i, :a] = f.agent_class, f.agent_ids, f.agent_velocity
     first = frames[0]
     return {
         "index": np.array([f.index for f in frames], dtype=np.int64),
@@ -234,6 +248,7 @@ def _stack_frames(frames: list[Frame]) -> dict[str, np.ndarray]:
         "agent_boxes_now": now,
         "agent_class": cls,
         "agent_ids": ids,
+        "agent_velocity": velocity,
         "intrinsics": first.intrinsics,
         "cam_to_ego": first.cam_to_ego,
         "post_rot": first.post_rot,
@@ -380,6 +395,8 @@ class SynthDataset:
             agent_class=arr["agent_class"][index][:a],
             agent_ids=arr["agent_ids"][index][:a],
             agent_boxes_now=arr["agent_boxes_now"][index][:a],
+            # datasets written before velocities were stored read as standing agents
+            agent_velocity=arr["agent_velocity"][index][:a] if "agent_velocity" in arr else np.zeros((a, 2)),
         )
 
     def frames(self, split: str | None = None) -> Iterator[Frame]:

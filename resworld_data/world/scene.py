@@ -10,6 +10,11 @@ differently: each purpose has its own random stream (each route's turns one of i
 own), and routes reach beyond what anyone drives, so a shorter scene is the start of
 a longer one, tick for tick.
 
+With ``WorldConfig.events`` (``WorldConfig.dynamic()``) the run also plays scenario
+events (``events.py``): crossing pedestrians, pull-outs, cut-ins, hard-braking
+leaders. Their vehicles join the fleet after the others and their pedestrians come
+after the sidewalk ones, so a world without events has the agents it always had.
+
 Ground truth per frame follows the released planner's conventions
 (``resworld.geometry``): the future is 6 steps of 0.5 s as per-step offsets in the
 planning frame (x right, y forward) of the current ego, the command comes from it by
@@ -26,6 +31,7 @@ import numpy as np
 
 from resworld.geometry import can_bus_row, command_from_future, ego_xy_to_planning, rigid_inverse
 
+from . import events as scenario
 from .camera import CameraRig
 from .config import FUTURE_STEPS, TICK_RATE_HZ, TICKS_PER_KEYFRAME, RenderConfig, WorldConfig, ticks_per_frame
 from .population import (
@@ -54,6 +60,7 @@ SPAWN_CLEARANCE_M = 12.0
 # length (end-point gradient and curvature smoothing); kept out of everyone's reach.
 ROUTE_TAIL_M = 10.0
 ROUTE_STREAM = 7  # spawn-key slot of the per-route streams, after the 7 named streams
+EVENT_ROUTE_EXTRA_M = 200.0  # the ego's route reaches this much further when event vehicles drive it
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,6 +95,7 @@ class Frame:
     agent_class: np.ndarray  # (A,) int8: 0 vehicle, 1 pedestrian
     agent_ids: np.ndarray  # (A,) int32, stable within the scene
     agent_boxes_now: np.ndarray  # (A, 5) float64, the same boxes at this frame's time
+    agent_velocity: np.ndarray  # (A, 2) float64, m/s in the planning frame of this ego, at this frame's time
 
 
 class Scene:
@@ -99,7 +107,7 @@ class Scene:
     def __init__(self, scene_id: str, config: WorldConfig, road_map: RoadMap, buildings: Boxes, parked: Boxes,
                  fleet: Fleet, fleet_colours: np.ndarray, log: TrafficLog, pedestrians: Pedestrians,
                  ped_xy: np.ndarray, ped_heading: np.ndarray, sun: np.ndarray,
-                 lights: TrafficLights | None = None) -> None:
+                 lights: TrafficLights | None = None, events: "scenario.ScenarioEvents | None" = None) -> None:
         self.scene_id = scene_id
         self.config = config
         self.road_map = road_map
@@ -112,12 +120,20 @@ class Scene:
         self._ped_xy, self._ped_heading = ped_xy, ped_heading  # (T, P, 2), (T, P)
         self.sun = sun
         self.lights = lights  # the signal plan the traffic ran with (None for a scene built without one)
+        # scenario events (``WorldConfig.events``): event vehicles are fleet members after
+        # the others, crossing pedestrians agents after the sidewalk ones; None: no events
+        self.events = events
         self.num_ticks = log.s.shape[0]
         n_moving = len(fleet.routes) - 1
+        n_crossing = 0 if events is None else len(events.plan.crossings)
         self.agent_class = np.concatenate([
-            np.full(n_moving + len(parked), AGENT_VEHICLE), np.full(len(pedestrians.speed), AGENT_PEDESTRIAN)
+            np.full(n_moving + len(parked), AGENT_VEHICLE),
+            np.full(len(pedestrians.speed) + n_crossing, AGENT_PEDESTRIAN),
         ]).astype(np.int8)
-        self.agent_size = np.concatenate([fleet.size[1:], parked.size, pedestrians.size])  # (A, 3)
+        sizes = [fleet.size[1:], parked.size, pedestrians.size]
+        if events is not None:
+            sizes.append(events.plan.crossings.size)
+        self.agent_size = np.concatenate(sizes)  # (A, 3)
         self._renderers: dict[RenderConfig, Renderer] = {}
 
     # ------------------------------------------------------------------ building
@@ -148,9 +164,20 @@ class Scene:
         warmup_ticks = int(round(config.warmup_s * TICK_RATE_HZ))
         horizon_s = config.warmup_s + duration_s + 1.0
         params = IdmParams()
-        fleet, s0, v0, colours = _spawn_fleet(road_map, root, r_fleet, config, params, horizon_s)
-        park = (parked.centre, parked.heading, parked.size[:, 0])
-        log = simulate(fleet, lights, park, s0, v0, warmup_ticks, scene_ticks)
+        events = None
+        if config.events.enabled:
+            # event vehicles drive the ego's route ahead of it: the ego's route reaches further
+            # (as far as the events are placed whatever the scene's length, so that a
+            # shorter scene places the same events)
+            fleet, s0, v0, colours = _spawn_fleet(
+                road_map, root, r_fleet, config, params, horizon_s, ego_extra_m=EVENT_ROUTE_EXTRA_M,
+                ego_horizon_s=max(horizon_s, config.warmup_s + config.events.horizon_s + 1.0))
+            fleet, colours, log, events = scenario.simulate(fleet, lights, road_map, parked, colours, s0, v0,
+                                                            warmup_ticks, scene_ticks, root, config, params)
+        else:
+            fleet, s0, v0, colours = _spawn_fleet(road_map, root, r_fleet, config, params, horizon_s)
+            park = (parked.centre, parked.heading, parked.size[:, 0])
+            log = simulate(fleet, lights, park, s0, v0, warmup_ticks, scene_ticks)
         # the world is the same for every duration only while no vehicle sees its route's end
         left = fleet.route_length - fleet.size[:, 0] / 2 - log.s.max(axis=0)
         assert np.all(left > params.lookahead_m + ROUTE_TAIL_M), f"a route is too short for the scene: {left.min():.1f} m left"
@@ -161,7 +188,7 @@ class Scene:
         sun = default_sun(r_sun.uniform(0.0, 2 * np.pi), r_sun.uniform(0.6, 1.1))
         name = scene_id if scene_id is not None else "scene-" + "-".join(str(x) for x in entropy)
         return cls(name, config, road_map, buildings, parked, fleet, colours, log, pedestrians,
-                   ped_xy, ped_heading, sun, lights)
+                   ped_xy, ped_heading, sun, lights, events)
 
     # ------------------------------------------------------------------ state
 
@@ -198,8 +225,13 @@ class Scene:
     def agent_poses(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
         """Global centre xy (A, 2) and heading (A,) of every agent (ego excluded) at ``tick``."""
         xy, heading = self._fleet_pose(tick)
-        return (np.concatenate([xy[1:], self.parked.centre, self._ped_xy[tick]]),
-                np.concatenate([heading[1:], self.parked.heading, self._ped_heading[tick]]))
+        parts_xy = [xy[1:], self.parked.centre, self._ped_xy[tick]]
+        parts_heading = [heading[1:], self.parked.heading, self._ped_heading[tick]]
+        if self.events is not None:
+            crossings = self.events.plan.crossings
+            parts_xy.append(crossings.xy(self.events.log.progress[tick]))
+            parts_heading.append(crossings.heading)
+        return np.concatenate(parts_xy), np.concatenate(parts_heading)
 
     def boxes_at(self, tick: int) -> Boxes:
         """Every box to render at ``tick``: buildings, parked and moving vehicles, pedestrians."""
@@ -207,12 +239,25 @@ class Scene:
         moving = Boxes(xy[1:], heading[1:], self.fleet.size[1:], self.fleet_colours[1:],
                        np.full(len(heading) - 1, STYLE_VEHICLE, dtype=np.int8))
         peds = self.pedestrians.boxes(self._ped_xy[tick], self._ped_heading[tick])
-        return Boxes.concat([self.buildings, self.parked, moving, peds])
+        parts = [self.buildings, self.parked, moving, peds]
+        if self.events is not None:
+            parts.append(self.events.crossing_boxes(tick))
+        return Boxes.concat(parts)
 
     def _fleet_pose(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
         if not 0 <= tick < self.num_ticks:
             raise IndexError(f"tick {tick} outside the scene (0..{self.num_ticks - 1})")
+        if self.events is not None:
+            return self.events.pose(self.fleet, self.log.s[tick], self.log.v[tick], tick)
         return self.fleet.pose(self.log.s[tick])
+
+    def agent_velocities(self, tick: int) -> np.ndarray:
+        """Global velocity (A, 2) of every agent at ``tick``: the central difference of
+        its positions one tick either side (one-sided at the scene's ends)."""
+        lo, hi = max(tick - 1, 0), min(tick + 1, self.num_ticks - 1)
+        if hi == lo:
+            return np.zeros((len(self.agent_class), 2))
+        return (self.agent_poses(hi)[0] - self.agent_poses(lo)[0]) * (TICK_RATE_HZ / (hi - lo))
 
     # ------------------------------------------------------------------ frames
 
@@ -243,6 +288,8 @@ class Scene:
         images, depth = renderer.render(pose, self.boxes_at(tick))
         status = self.ego_status(tick)
         future, valid, boxes, box_valid, now, ids = self.ground_truth(tick)
+        rotation = rigid_inverse(pose)[:2, :2]
+        velocity = ego_xy_to_planning(self.agent_velocities(tick)[ids] @ rotation.T)
         return Frame(
             scene_id=self.scene_id,
             index=tick if index is None else index,
@@ -267,6 +314,7 @@ class Scene:
             agent_class=self.agent_class[ids],
             agent_ids=ids.astype(np.int32),
             agent_boxes_now=now,
+            agent_velocity=velocity,
         )
 
     def ground_truth(self, tick: int) -> tuple[np.ndarray, ...]:
@@ -304,8 +352,17 @@ class Scene:
         return future, valid, boxes, box_valid, now, ids
 
 
+def scene_occurrences(scene: Scene) -> list["scenario.Occurrence"]:
+    """The scenario events that happened in a scene (none without ``WorldConfig.events``)."""
+    if scene.events is None:
+        return []
+    return scenario.occurrences(scene.events, len(scene.fleet.routes), len(scene.parked),
+                                len(scene.pedestrians.speed), scene.num_ticks)
+
+
 def _spawn_fleet(road_map: RoadMap, root: np.random.SeedSequence, rng: np.random.Generator, config: WorldConfig,
-                 params: IdmParams, horizon_s: float) -> tuple[Fleet, np.ndarray, np.ndarray, np.ndarray]:
+                 params: IdmParams, horizon_s: float, ego_extra_m: float = 0.0,
+                 ego_horizon_s: float | None = None) -> tuple[Fleet, np.ndarray, np.ndarray, np.ndarray]:
     """Ego (vehicle 0) and moving vehicles on random lanes, apart from each other.
 
     Placement (lane, start, speed) draws a fixed number of values per vehicle and
@@ -324,7 +381,10 @@ def _spawn_fleet(road_map: RoadMap, root: np.random.SeedSequence, rng: np.random
     for k in range(n):
         # a bound on the distance driven (IDM never exceeds the desired speed by more than
         # one tick of acceleration) plus what the vehicle looks ahead
-        reach = (desired[k] + 1.0) * horizon_s + params.lookahead_m + ROUTE_TAIL_M + sizes[k, 0]
+        h = ego_horizon_s if k == 0 and ego_horizon_s is not None else horizon_s
+        reach = (desired[k] + 1.0) * h + params.lookahead_m + ROUTE_TAIL_M + sizes[k, 0]
+        if k == 0:
+            reach += ego_extra_m
         for attempt in range(30):
             edge = int(rng.integers(len(road_map.edges)))
             direction = 1 if rng.random() < 0.5 else -1

@@ -15,16 +15,17 @@ import time
 
 import numpy as np
 
-from .config import RenderConfig
+from .config import WORLD_PRESETS, RenderConfig, WorldConfig
 from .scene import Scene
 
 SIZES = ((96, 256), (256, 704))
 
 
-def measure(seed: int = 0, frames: int = 20, sizes: tuple[tuple[int, int], ...] = SIZES) -> dict:
+def measure(seed: int = 0, frames: int = 20, sizes: tuple[tuple[int, int], ...] = SIZES,
+            world: WorldConfig | None = None) -> dict:
     """Seconds for ``Scene.generate`` and per-frame render / full-frame times per size."""
     start = time.perf_counter()
-    scene = Scene.generate(seed)
+    scene = Scene.generate(seed, world)
     out: dict = {"generate_s": time.perf_counter() - start, "sizes": {}}
     ticks = scene.frame_ticks("keyframe")
     for h, w in sizes:
@@ -55,10 +56,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--json", action="store_true", help="also print the numbers as JSON")
+    parser.add_argument("--world", choices=sorted(WORLD_PRESETS), default="default",
+                        help="default: WorldConfig(); dynamic: WorldConfig.dynamic() (scenario events)")
+    parser.add_argument("--generate-only", action="store_true", help="time Scene.generate only (no frames)")
     args = parser.parse_args(argv)
-    result = measure(args.seed, args.frames)
+    result = measure(args.seed, args.frames, () if args.generate_only else SIZES, WORLD_PRESETS[args.world]())
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, numpy {np.__version__}")
-    print(f"Scene.generate (default WorldConfig, 20 s): {result['generate_s']:.2f} s")
+    print(f"Scene.generate ({args.world} world, 20 s): {result['generate_s']:.2f} s")
     print(f"{'images':<12}{'render med ms':>15}{'render p90 ms':>15}{'frame med ms':>15}")
     for name, r in result["sizes"].items():
         print(f"{name:<12}{r['render_median_ms']:>15.1f}{r['render_p90_ms']:>15.1f}{r['frame_median_ms']:>15.1f}")

@@ -3,7 +3,8 @@
 Each moving vehicle follows its route (``routes.Route``) with the Intelligent Driver
 Model (Treiber et al. 2000): it keeps a desired speed, slows for curves ahead (lateral
 acceleration limit), follows the nearest vehicle on its path, and stops at a virtual
-obstacle for a red light or, when turning left, for oncoming traffic. Intersections
+obstacle for a red light or, when turning left, for oncoming traffic, and (with the
+scenario events of ``events.py``) for a pedestrian crossing its path. Intersections
 run two signal phases (roads along x, then roads along y) with an all-red clearance.
 
 State per vehicle is its arc length ``s`` and speed ``v``; the whole fleet is stepped
@@ -100,8 +101,15 @@ class Fleet:
             self.ev_turn[i, :q] = r.event_turn
         self.route_length = (self.num_points - 1) * ROUTE_STEP_M
 
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (N, ..., 2) and headings (N, ...) of every vehicle at arc lengths ``s`` (N, ...)."""
+    def pose(self, s: np.ndarray, offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (N, ..., 2) and headings (N, ...) of every vehicle at arc lengths ``s`` (N, ...).
+
+        ``offset`` (N, ...) shifts each position that many metres left of its route
+        (scenario events: a vehicle in the next lane or the shoulder of its route).
+        """
+        if offset is not None:
+            xy, heading = self.pose(s)
+            return xy + np.asarray(offset)[..., None] * np.stack([-np.sin(heading), np.cos(heading)], axis=-1), heading
         s = np.asarray(s, dtype=np.float64)
         f = np.clip(s / ROUTE_STEP_M, 0.0, (self.num_points - 1).reshape((-1,) + (1,) * (s.ndim - 1)) - 1e-6)
         i = np.floor(f).astype(np.int64)
@@ -127,6 +135,13 @@ class TrafficLog:
     a: np.ndarray
 
 
+# What bounds a vehicle's acceleration (``accelerations(explain=...)``): the free road
+# (desired speed, curves), a vehicle ahead, a pedestrian on the path, a stop line
+# (red light, left-turn yield), the route's end.
+BOUND_FREE, BOUND_VEHICLE, BOUND_WALKER, BOUND_STOP, BOUND_END = range(5)
+BOUND_MARGIN_MPS2 = 0.3  # a term bounds only when it is this far below the free-road acceleration
+
+
 def _idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, p: IdmParams) -> np.ndarray:
     """IDM acceleration; ``gap`` = inf where there is nothing ahead."""
     free = 1.0 - (v / np.maximum(v0, 0.1)) ** p.exponent
@@ -137,7 +152,9 @@ def _idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, p: 
 
 def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray, np.ndarray, np.ndarray],
                   s: np.ndarray, v: np.ndarray, t: float,
-                  pose: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                  pose: tuple[np.ndarray, np.ndarray] | None = None, offset: np.ndarray | None = None,
+                  walkers: tuple[np.ndarray, np.ndarray] | None = None,
+                  explain: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """IDM acceleration (N,) of every fleet vehicle at arc lengths ``s`` and speeds ``v`` (N,), time ``t``.
 
     Args:
@@ -148,6 +165,14 @@ def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray,
             other than this model (the closed-loop ego) is seen where it really is,
             while its ``s`` (its progress along its route) still places it for the
             signals and for junction yielding.
+        offset: (N,) metres left of its route each vehicle drives (``Fleet.pose``); its
+            look-ahead runs along the shifted path. None: every vehicle on its route.
+        walkers: pedestrians on the road as (positions (Q, H, 2) now and at the next
+            instants of their walk, length (Q,)): a vehicle stops before any of these
+            points that lies on its path ahead of its front, whatever the heading.
+        explain: filled, when given, with ``leader`` (N,) the index (fleet, then
+            parked) of the vehicle each one follows or -1, and ``bound`` (N,) the
+            ``BOUND_*`` term that limits its acceleration.
     """
     p = fleet.params
     n = len(fleet.routes)
@@ -158,7 +183,7 @@ def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray,
     not_self = ~np.eye(n, len(lengths), dtype=bool)[:, None, :]  # (N, 1, M)
     rows = np.arange(n)
 
-    pos, head = fleet.pose(s) if pose is None else pose  # (N, 2), (N,)
+    pos, head = fleet.pose(s, offset) if pose is None else pose  # (N, 2), (N,)
     # next intersection event: the first whose exit the vehicle's rear has not passed
     ev = np.sum(fleet.ev_exit + half_len[:, None] < s[:, None], axis=1)
     ev_stop = fleet.ev_stop[rows, ev]
@@ -170,7 +195,7 @@ def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray,
 
     # --- vehicles on my path ahead (moving ones, then parked ones)
     ahead_s = s[:, None] + offsets[None, :]  # (N, K)
-    ahead_xy, ahead_head = fleet.pose(ahead_s)  # (N, K, 2), (N, K)
+    ahead_xy, ahead_head = fleet.pose(ahead_s, None if offset is None else np.repeat(offset[:, None], len(offsets), 1))
     all_xy = np.concatenate([pos, park_xy])  # (M, 2)
     all_head = np.concatenate([head, park_heading])
     all_v = np.concatenate([v, np.zeros(len(park_len))])
@@ -195,6 +220,10 @@ def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray,
     best = pair_gap == gap[ni]
     lead_dpsi = dpsi[ok][best]
     v_lead[ni[best]] = np.where(lead_dpsi < 1.0, all_v[mi[best]] * np.cos(lead_dpsi), 0.0)
+    if explain is not None:
+        leader = np.full(n, -1, dtype=np.int64)
+        leader[ni[best]] = mi[best]
+        explain["leader"] = leader
 
     # --- desired speed, lowered ahead of curves
     vc_now = fleet.gather(fleet.curve_speed, s)
@@ -203,6 +232,25 @@ def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray,
     v0 = np.minimum(fleet.desired_speed, np.minimum(vc_now, v_allow))
 
     acc = _idm(v, v0, gap, v_lead, p)
+    terms = [acc]
+
+    # --- pedestrians on the road: standing obstacles wherever their walk meets my path
+    if walkers is not None and len(walkers[1]):
+        w_xy, w_len = walkers
+        per = w_xy.shape[1]
+        flat = w_xy.reshape(-1, 2)
+        wx = flat[None, None, :, 0] - ahead_xy[:, :, None, 0]  # (N, K, Q*H)
+        wy = flat[None, None, :, 1] - ahead_xy[:, :, None, 1]
+        wi, wk, wq = np.nonzero(wx * wx + wy * wy < p.path_radius_m ** 2)
+        hk = ahead_head[wi, wk]
+        w_along = wx[wi, wk, wq] * np.cos(hk) + wy[wi, wk, wq] * np.sin(hk)
+        w_gap = offsets[wk] + w_along - 0.5 * (fleet.size[wi, 0] + w_len[wq // per])
+        ahead_of_me = w_gap >= 0.0  # one already beside my bonnet is passing me, not blocking
+        walk_gap = np.full(n, np.inf)
+        np.minimum.at(walk_gap, wi[ahead_of_me], w_gap[ahead_of_me])
+        terms.append(_idm(v, v0, walk_gap, np.zeros(n), p))
+    else:
+        terms.append(np.full(n, np.inf))
 
     # --- virtual stops: red light, left-turn yield, end of route
     axis = ev_app // 2
@@ -221,7 +269,14 @@ def accelerations(fleet: Fleet, lights: TrafficLights, parked: tuple[np.ndarray,
     to_end = fleet.route_length - s - half_len
     end_gap = np.where(to_end <= p.lookahead_m, to_end + p.min_gap_m, np.inf)
     for g in (stop_gap, end_gap):
-        acc = np.minimum(acc, _idm(v, v0, g, np.zeros(n), p))
+        terms.append(_idm(v, v0, g, np.zeros(n), p))
+    acc = terms[0]
+    for term in terms[1:]:
+        acc = np.minimum(acc, term)
+    if explain is not None:
+        free = _idm(v, v0, np.full(n, np.inf), np.zeros(n), p)
+        bound = np.argmin(np.stack(terms), axis=0) + 1
+        explain["bound"] = np.where(acc < free - BOUND_MARGIN_MPS2, bound, BOUND_FREE)
     return np.clip(acc, -p.max_decel, p.max_accel)
 
 
