@@ -112,3 +112,9 @@ DRIVE_SEED ?= 1
 drive: venv
 	$(VENV)/bin/resworld drive --model-dir $(MODEL_DIR) --scenes $(DRIVE_SCENES) --seed $(DRIVE_SEED) --workers 2 --pdm-every 4 \
 	  --json artifacts/drive/drive.json --markdown artifacts/drive/drive.md --out artifacts/drive
+
+# Every failure the fleet heals, scripted on a real fleet (3 replicas, 6 sessions streaming, every plan
+# checked against one undisturbed server): the Chaos section of docs/FLEET.md + docs/chaos.json.
+.PHONY: chaos
+chaos: serve-venv system-deps
+	$(VENV)/bin/resworld bench chaos --model-dir $(MODEL_DIR)

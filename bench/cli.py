@@ -4,6 +4,7 @@
     resworld bench --smoke --json /tmp/b.json  # a check of the code: /tmp/b.json + /tmp/b.md
     resworld bench soak ...                  # the soak and overload run: docs/SOAK.md (bench/soak.py)
     resworld bench fleet ...                 # the store, failover and replica runs: docs/FLEET.md (bench/fleet.py)
+    resworld bench chaos ...                 # every failure case on a real fleet: docs/FLEET.md "Chaos" (bench/chaos.py)
 
 Only ``--write-docs`` writes the committed pages in docs/, and a smoke run may not
 (its numbers are not measurements); any other run writes its Markdown beside its
@@ -37,6 +38,7 @@ def _sections(text: str) -> tuple[str, ...]:
 RUNS: dict[str, tuple[str, str]] = {
     "soak": ("bench.soak", "closed-loop soak, then open-loop overload, on a server it starts: docs/SOAK.md + docs/soak.json"),
     "fleet": ("bench.fleet", "store write-through, failover and one vs two replicas: docs/FLEET.md + docs/fleet.json"),
+    "chaos": ("bench.chaos", "every failure case on a real fleet while sessions stream: docs/FLEET.md (Chaos) + docs/chaos.json"),
 }
 
 
@@ -45,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     from bench.suite import SECTIONS
 
-    runs = parser.add_subparsers(dest="run", metavar="{soak,fleet}", help="a run of its own (without one: the suite)")
+    runs = parser.add_subparsers(dest="run", metavar="{" + ",".join(RUNS) + "}", help="a run of its own (without one: the suite)")
     for name, (module, text) in RUNS.items():
         importlib.import_module(module).add_arguments(runs.add_parser(name, help=text, description=text))
 

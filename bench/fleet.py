@@ -353,7 +353,10 @@ def run_command(args: argparse.Namespace) -> int:
         return 2
     doc = run(cfg, log=lambda line: print(line, file=sys.stderr, flush=True))
     Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
-    Path(args.markdown).write_text(markdown(doc, command_line(args)))
+    from bench.chaos import kept_section  # the page's Chaos section is `resworld bench chaos`'s: kept as it is
+
+    kept = kept_section(Path(args.markdown))
+    Path(args.markdown).write_text(markdown(doc, command_line(args)) + ("\n" + kept if kept else ""))
     return 0
 
 

@@ -118,6 +118,9 @@ class RouterConfig:
         body_timeout_s: longest pause between two reads of a request body (``client_body_timeout``:
             closed without a reply); nginx has no whole-body deadline, the replica's ``body_timeout_s`` is one.
         keepalive_timeout_s: idle time of a client connection between requests.
+        upstream_keepalive_timeout_s: idle time after which nginx closes a pooled connection to a replica
+            (the upstream ``keepalive_timeout``); under the replicas' own ``keep_alive_timeout_s``, so nginx
+            never sends a request on a connection the replica is closing (nginx's default, 60 s, would).
         max_header_bytes: a request head over this gets 431 with the service's envelope
             (``large_client_header_buffers 2 max_header_bytes/2``: one header line at most half of it).
         max_connections_per_client: connections with a request in progress per client address
@@ -149,6 +152,7 @@ class RouterConfig:
     header_timeout_s: float = 5.0
     body_timeout_s: float = 10.0
     keepalive_timeout_s: float = 5.0
+    upstream_keepalive_timeout_s: float = 4.0
     max_header_bytes: int = 16 * 1024
     max_connections_per_client: int = 128
     max_connections: int = 2048
@@ -172,7 +176,7 @@ class RouterConfig:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("connect_timeout_s", "read_timeout_s", "stream_timeout_s", "retry_timeout_s", "fail_timeout_s",
-                     "header_timeout_s", "body_timeout_s", "keepalive_timeout_s", "drain_timeout_s"):
+                     "header_timeout_s", "body_timeout_s", "keepalive_timeout_s", "upstream_keepalive_timeout_s", "drain_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.retry_timeout_s > self.connect_timeout_s + self.read_timeout_s:
@@ -329,6 +333,7 @@ http {{
         hash $resworld_session_key consistent;
 {servers}
         keepalive {config.keepalive};
+        keepalive_timeout {_ms(config.upstream_keepalive_timeout_s)};
     }}
 
     server {{
@@ -486,6 +491,19 @@ class Nginx:
 
     def alive(self) -> bool:
         return self.process is not None and self.process.poll() is None
+
+    def workers(self) -> set[int]:
+        """Pids of the master's worker processes now (empty once it exited, or where /proc cannot tell).
+
+        After a reload the old workers stay until they have finished what they hold; a
+        KILLed master leaves its workers running, still holding the listen socket.
+        """
+        if not self.alive():
+            return set()
+        try:
+            return {int(p) for p in Path(f"/proc/{self.pid}/task/{self.pid}/children").read_text().split()}
+        except OSError:
+            return set()
 
     def error_log_tail(self, chars: int = 2000) -> str:
         try:

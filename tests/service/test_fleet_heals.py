@@ -5,8 +5,12 @@
 * a replica SIGKILLed: dropped from the ring, restarted on its port, back in the ring;
 * a replica SIGSTOPped (hung): its liveness probes fail, it is killed and replaced,
   and a request sent to it meanwhile is answered by the ring;
-* the router's proxy timeouts follow the replicas' request deadline, and a stop
-  drains nginx (SIGQUIT) instead of cutting the requests in progress.
+* the router (nginx master) SIGKILLed: its orphaned workers drain, it is restarted on
+  its port with the current ring, and the fleet goes on;
+* the router's proxy timeouts follow the replicas' request deadline, its limits the
+  replicas' own ``RESWORLD_*`` limits, and a stop drains nginx (SIGQUIT) instead of
+  cutting the requests in progress;
+* a store the fleet did not start (``store_url``) is never restarted by it.
 
 Time inside the fleet (probe intervals, restart backoff) runs on a clock the tests
 advance; nginx and redis-server are Debian packages: these tests fail, not skip, without them.
@@ -26,10 +30,12 @@ import pytest
 
 from resworld_fleet.process import free_port
 from resworld_fleet.router import MissingProgram, Nginx, RouterConfig, deadline_timeouts, find_program, nginx_conf, worker_user
-from resworld_fleet.supervisor import Fleet, FleetConfig
+from resworld_fleet.supervisor import Fleet, FleetConfig, RedisProcess, ReplicaLimits
 from tests.service.conftest import SERVER_SETTINGS, drive, frame_json
 
-REPLICA = {**SERVER_SETTINGS, "RESWORLD_INTRA_OP_THREADS": "1", "RESWORLD_MAX_BATCH_SIZE": "2", "RESWORLD_SWEEP_INTERVAL_S": "0.2"}
+# the head and body timeouts differ from the service's defaults: the router must take the replicas' values
+REPLICA = {**SERVER_SETTINGS, "RESWORLD_INTRA_OP_THREADS": "1", "RESWORLD_MAX_BATCH_SIZE": "2", "RESWORLD_SWEEP_INTERVAL_S": "0.2",
+           "RESWORLD_HEADER_TIMEOUT_S": "4", "RESWORLD_BODY_TIMEOUT_S": "8"}  # fmt: skip
 BACKOFF_S = 5.0
 
 
@@ -166,6 +172,96 @@ def test_a_hung_replica_is_replaced_and_its_requests_answered(healing, export_ti
         assert r.status_code == 200 and r.json()["results"][0]["history"]["reset"] is False, r.text
 
 
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs; an orphan's zombie (nobody may reap it here) counts as gone."""
+    try:
+        stat = open(f"/proc/{pid}/stat").read()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_a_killed_router_is_restarted_on_its_port(healing, export_tiny):
+    fleet, clock, lines = healing
+    model = export_tiny("warp")
+    old, url = fleet.router, fleet.router.url
+    workers = old.workers()
+    assert workers, "nginx runs its workers"
+    os.kill(old.pid, signal.SIGKILL)
+    old.process.wait(10)
+    fleet.check()  # no longer the end of the fleet: a restart after the backoff
+    assert fleet.router is old and not old.alive()
+    assert any(f"router (nginx pid {old.pid}) exited" in line for line in lines), lines
+    # the orphaned workers got QUIT: they finish what they hold (worker_shutdown_timeout at most) and exit
+    deadline = time.monotonic() + old.config.drain_timeout_s + 10
+    while any(_alive(p) for p in workers):
+        assert time.monotonic() < deadline, f"the old router's workers {workers} still run"
+        time.sleep(0.05)
+    clock.now += BACKOFF_S / 2
+    fleet.check()
+    assert fleet.router is old, "restarted before its backoff"
+    heal(fleet, clock, lambda: fleet.router.alive(), "router restart")
+    assert fleet.router.url == url and fleet.router.pid != old.pid
+    assert fleet.router.config.replicas == tuple(f"127.0.0.1:{r.server.port}" for r in fleet.replicas)
+    assert fleet.state()["router"] == {"url": url, "pid": fleet.router.pid}
+    assert any("router: nginx" in line and "restarted" in line for line in lines), lines
+    with httpx.Client(base_url=url, timeout=60) as client:
+        r = post(client, model, "heal-router", 0.0)
+        assert r.status_code == 200, r.text
+
+
+def test_router_limits_are_the_replicas(healing, tmp_path, export_tiny, monkeypatch):
+    fleet, _, _ = healing
+    config = fleet.router.config
+    assert (config.header_timeout_s, config.body_timeout_s) == (4.0, 8.0)  # the fixture's RESWORLD_* values, not nginx's defaults
+    text = nginx_conf(config)
+    assert "client_header_timeout 4000ms;" in text and "client_body_timeout 8000ms;" in text
+
+    # the replicas' environment is this process's, overlaid by replica_settings: both reach the router
+    monkeypatch.setenv("RESWORLD_KEEP_ALIVE_TIMEOUT_S", "3")
+    monkeypatch.setenv("RESWORLD_HEADER_TIMEOUT_S", "99")  # replica_settings wins, as in the replicas' environment
+    settings = {"RESWORLD_HEADER_TIMEOUT_S": "7.5", "RESWORLD_BODY_TIMEOUT_S": "12", "RESWORLD_MAX_HEADER_BYTES": "32768",
+                "RESWORLD_MAX_CONNECTIONS": "500", "RESWORLD_MAX_CONNECTIONS_PER_CLIENT": "20", "RESWORLD_RETRY_AFTER_S": "3"}  # fmt: skip
+    model_dir = export_tiny("warp").model_dir
+    other = Fleet(FleetConfig(model_dir=model_dir, port=free_port(), replica_settings=settings, max_body_bytes=1 << 20, request_timeout_s=7.0))
+    c = other.router_config(("127.0.0.1:9000",))
+    assert (c.header_timeout_s, c.body_timeout_s, c.keepalive_timeout_s) == (7.5, 12.0, 3.0)
+    assert (c.max_header_bytes, c.max_connections, c.max_connections_per_client, c.retry_after_s) == (32768, 500, 20, 3)
+    assert c.replica_max_connections == 20 and c.keepalive == 19  # the idle pool stays under the replica's per-address cap
+    assert (c.max_body_bytes, c.read_timeout_s) == (1 << 20, 12.0)  # deadline 7 s + margin 5 s
+    assert c.upstream_keepalive_timeout_s < 3.0  # nginx drops a pooled connection before the replica closes it
+    text = nginx_conf(c)
+    assert "large_client_header_buffers 2 16384;" in text and "max_conns=20" in text and "Retry-After 3" in text
+    assert f"keepalive_timeout {round(c.upstream_keepalive_timeout_s * 1000)}ms;" in text and "keepalive_timeout 3000ms;" in text
+    no_cap = Fleet(FleetConfig(model_dir=model_dir, port=free_port(), replica_settings={"RESWORLD_MAX_CONNECTIONS_PER_CLIENT": "0"}))
+    assert no_cap.router_config(("127.0.0.1:9000",)).replica_max_connections is None
+
+    with pytest.raises(ValueError, match="RESWORLD_BODY_TIMEOUT_S must be a number, got 'soon'"):
+        ReplicaLimits.from_environment({"RESWORLD_BODY_TIMEOUT_S": "soon"})
+    with pytest.raises(ValueError, match="RESWORLD_MAX_HEADER_BYTES must be >= 1024"):
+        ReplicaLimits.from_environment({"resworld_max_header_bytes": "100"})
+    with pytest.raises(ValueError, match="RESWORLD_MAX_CONNECTIONS_PER_CLIENT=1"):
+        Fleet(FleetConfig(model_dir=model_dir, replica_settings={"RESWORLD_MAX_CONNECTIONS_PER_CLIENT": "1"}))
+
+
+def test_a_store_given_by_url_is_not_restarted(tmp_path, export_tiny):
+    """``store_url``: the fleet starts no store, so it restarts none; the replica goes on degraded."""
+    clock, lines = Clock(), []
+    with RedisProcess(tmp_path / "external") as store:
+        config = FleetConfig(model_dir=export_tiny("warp").model_dir, replicas=1, port=free_port(), store_url=store.url,
+                             replica_settings=REPLICA, restart_backoff_s=1.0, restart_backoff_max_s=2.0)  # fmt: skip
+        with Fleet(config, log=lines.append, clock=clock) as fleet:
+            assert fleet.store is None and fleet.state()["store"] == {"url": store.url, "pid": None}
+            os.kill(store.pid, signal.SIGKILL)
+            store.process.wait(10)
+            for _ in range(10):
+                clock.now += 1.0
+                fleet.check()
+            assert not store.ping(), "something answers on the external store's port"
+            assert len(fleet.replicas) == 1 and fleet.router.alive()
+            assert not any("store" in line and "restart" in line for line in lines), lines
+
+
 def test_router_timeouts_follow_the_request_deadline(healing, tmp_path):
     fleet, _, _ = healing
     config = fleet.router.config
@@ -232,3 +328,10 @@ def test_stopping_the_router_drains_requests_in_progress(tmp_path):
         upstream.shutdown()
     assert router.process.returncode == 0  # exited by itself after the drain, not killed
     assert len(replies) == 1 and replies[0].status_code == 200 and replies[0].text == "done"
+
+
+def test_the_fleet_takes_every_store_url_the_replicas_open():
+    from resworld_fleet.supervisor import STORE_SCHEMES
+    from service.store import CLUSTER_SCHEMES, NODE_SCHEMES
+
+    assert sorted(STORE_SCHEMES) == sorted(f"{s}://" for s in NODE_SCHEMES + CLUSTER_SCHEMES)
