@@ -118,3 +118,36 @@ drive: venv
 .PHONY: chaos
 chaos: serve-venv system-deps
 	$(VENV)/bin/resworld bench chaos --model-dir $(MODEL_DIR)
+
+# The whole ablation (5 variants x 2 seeds) on one GPU, the 10 runs at once (docs/training.md, "Ablation").
+# Needs no network: python3 with a CUDA build of torch (a .venv here is used when it exists), and the
+# dataset, generated first on the same machine when missing (resworld synth, about 200 s on one core).
+# Sized to end within about 10 minutes on one H100: an estimate until run (ABL_STEPS etc. resize it).
+# Checkpoints go to ABL_OUT; the small files to keep (a JSON per run, the table) to ABL_RESULTS.
+ABL_PYTHON ?= $(if $(wildcard $(PY)),$(PY),$(PYTHON))
+ABL_DATA ?= data/synth-tiny-train
+ABL_NAME ?= gpu-600
+ABL_OUT ?= runs/ablation-$(ABL_NAME)
+ABL_RESULTS ?= docs/ablation/$(ABL_NAME)
+ABL_DEVICE ?= cuda
+ABL_JOBS ?= 10
+ABL_STEPS ?= 600
+ABL_BATCH ?= 8
+ABL_WARMUP ?= 100
+ABL_EMA_RAMP ?= 200
+ABL_EVAL_EVERY ?= 200
+ABL_EVAL_SAMPLES ?= 128
+.PHONY: ablation-gpu ablation-gpu-device
+ablation-gpu: ablation-gpu-device $(ABL_DATA)/index.json
+	PYTHONUNBUFFERED=1 $(ABL_PYTHON) -m resworld_cli ablation --data $(ABL_DATA) --out $(ABL_OUT) --results $(ABL_RESULTS) \
+	  --device $(ABL_DEVICE) --jobs $(ABL_JOBS) --variants baseline,tr-world,fgtr,full,full+future --seeds 0,1 \
+	  --steps $(ABL_STEPS) --batch-size $(ABL_BATCH) --warmup-steps $(ABL_WARMUP) --ema-ramp $(ABL_EMA_RAMP) \
+	  --eval-every $(ABL_EVAL_EVERY) --eval-samples $(ABL_EVAL_SAMPLES)
+
+$(ABL_DATA)/index.json:
+	$(ABL_PYTHON) -m resworld_cli synth --scenes 80 --seed 0 --out $(ABL_DATA) --quiet
+
+# Refuses at once, before the data is generated, when the device is not there.
+ablation-gpu-device:
+	@$(ABL_PYTHON) -c 'import sys, model.train as t; t.resolve_device(sys.argv[1])' $(ABL_DEVICE) 2>/dev/null || \
+	  { echo "ablation-gpu: device $(ABL_DEVICE) is not available to $(ABL_PYTHON) (no GPU, or no CUDA build of torch)" >&2; exit 2; }

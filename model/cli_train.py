@@ -6,7 +6,9 @@
 A run directory that holds ``last.pt`` is resumed when its run has the same
 configuration (model, recipe, sample count), refused with the differences named
 when it does not; ``--fresh`` starts it over. Run the same command again after an
-interruption and it continues where it stopped.
+interruption and it continues where it stopped. ``--device cuda`` trains on the GPU
+(the samples are still read and assembled on the CPU); asked for where
+``torch.cuda.is_available()`` is false, it is refused with exit status 2.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from model.config import CONFIGS, LossConfig, ResWorldConfig, get_config
-from model.train import ResumeMismatchError, TrainConfig, Trainer
+from model.train import DeviceUnavailableError, ResumeMismatchError, TrainConfig, Trainer, device_name, device_planner, resolve_device
 
 VARIANTS = {  # the paper's Table 3 ablation
     "full": {"flags__use_tr_world": True, "flags__use_fgtr": True},
@@ -60,8 +62,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ship", default=None, help="copy the EMA checkpoint here when done")
     parser.add_argument("--no-eval", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
+    add_device_argument(parser)
     add_loss_arguments(parser)
     add_recipe_arguments(parser)
+
+
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
+    """``--device cpu|cuda|cuda:N`` (default cpu); whether it exists is checked when the command runs."""
+
+    def device(text: str) -> str:
+        try:
+            return device_name(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parser.add_argument("--device", type=device, default="cpu", metavar="{cpu,cuda,cuda:N}",
+                        help="where the model, optimiser state and batches live (default cpu); data loading stays on the CPU")
 
 
 def add_recipe_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
@@ -87,9 +103,15 @@ def recipe_from(args: argparse.Namespace, **overrides: Any) -> TrainConfig:
 def run(args: argparse.Namespace) -> int:
     from resworld_data.world import RenderConfig, SynthDataset, write_dataset
     from resworld_data.samples import SampleTable
-    from model.evaluate import evaluate, markdown_table, torch_planner
+    from model.checkpoint import load_checkpoint
+    from model.evaluate import evaluate, markdown_table
 
     start = time.perf_counter()
+    try:
+        device = resolve_device(args.device)
+    except DeviceUnavailableError as exc:
+        print(f"resworld train: {exc}", file=sys.stderr)
+        return 2
     cfg = get_config(args.config).replace(**VARIANTS[args.variant])
     if args.temporal_mode:
         cfg = cfg.replace(flags__temporal_mode=args.temporal_mode)
@@ -113,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
         val = SampleTable(dataset, "val", cfg.num_frames - 1, require_future=True, wrap_yaw=cfg.can_bus_wrap_yaw, can_bus_rotation=cfg.can_bus_rotation)
     print(f"{len(train)} training samples loaded ({time.perf_counter() - start:.0f}s)", flush=True)
     try:
-        trainer = Trainer(cfg, tc, train, args.out, val_samples=val, fresh=args.fresh, log=lambda line: print(line, flush=True))
+        trainer = Trainer(cfg, tc, train, args.out, val_samples=val, fresh=args.fresh, log=lambda line: print(line, flush=True),
+                          device=device)
     except ResumeMismatchError as exc:
         print(f"resworld train: {exc}", file=sys.stderr)
         return 2
@@ -123,8 +146,8 @@ def run(args: argparse.Namespace) -> int:
         Path(args.ship).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(out / "ema.safetensors", args.ship)
     if val is not None:
-        planner, _ = torch_planner(out / "ema.safetensors")
-        result = evaluate(planner, val)
+        _, shipped = load_checkpoint(out / "ema.safetensors")  # the file shipped, not the model in memory
+        result = evaluate(device_planner(shipped.to(device), device), val)
         (out / "eval.json").write_text(json.dumps(result, indent=2))
         (out / "eval.md").write_text(markdown_table(result) + "\n")
         print(markdown_table(result))

@@ -8,6 +8,13 @@ different run is refused). Logs: one progress line every ``log_every`` steps
 (steps/s, samples/s, elapsed, ETA), per-step loss terms (JSONL, CSV), validation
 metrics of the EMA model every ``eval_every`` steps (JSONL, CSV), curves as PNG,
 and the run's compute in ``summary.json``. The shipped checkpoint is the EMA model.
+
+On ``device="cuda"`` the model, its optimiser state, the EMA and each batch live on
+the GPU while the samples are assembled on the CPU, one batch ahead, in pinned
+memory; the arithmetic stays float32 (TF32 off), and every file holds CPU tensors,
+so a run's files look the same whichever device wrote them. CUDA runs are seeded
+but not bit for bit reproducible (grid sampling's backward, ``grid_sample``, adds with
+atomics); on the CPU nothing changes.
 """
 
 from __future__ import annotations
@@ -20,7 +27,8 @@ import os
 import platform
 import random
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -100,6 +108,63 @@ class ResumeMismatchError(ValueError):
     """The run directory holds a run whose configuration differs from the requested one."""
 
 
+class DeviceUnavailableError(ValueError):
+    """The requested device does not exist on this machine (CUDA asked for, none there)."""
+
+
+def device_name(text: str) -> str:
+    """``cpu``, ``cuda`` or ``cuda:N`` (the ``--device`` flags' type); anything else is a ValueError."""
+    if text == "cpu" or text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit()):
+        return text
+    raise ValueError(f"device must be cpu, cuda or cuda:N, not {text!r}")
+
+
+def resolve_device(name: str) -> torch.device:
+    """The ``torch.device`` for ``name`` (``cuda``: the current one, with its index), checked to exist
+    (:class:`DeviceUnavailableError` if not)."""
+    device = torch.device(device_name(name))
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "no CUDA"
+            raise DeviceUnavailableError(
+                f"--device {name} asks for CUDA, but torch.cuda.is_available() is false here "
+                f"(torch {torch.__version__}, built with {build}); train with --device cpu, or on a machine with a GPU "
+                "and a CUDA build of torch")
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            raise DeviceUnavailableError(f"--device {name}: this machine has {count} CUDA device(s) (cuda:0..cuda:{count - 1})")
+        if device.index is None:  # the current one, named: the run records which
+            device = torch.device("cuda", torch.cuda.current_device())
+    return device
+
+
+def to_cpu(value: Any) -> Any:
+    """``value`` with every tensor in it (nested in dicts, lists, tuples) on the CPU (the files' layout)."""
+    if isinstance(value, torch.Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return type(value)((k, to_cpu(v)) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return type(value)(to_cpu(v) for v in value)
+    return value
+
+
+def device_planner(model: nn.Module, device: torch.device):
+    """:func:`model.evaluate.module_planner` for a model on ``device``: numpy in, numpy out."""
+    from model.evaluate import TRAJECTORY_KEYS, module_planner
+
+    if device.type == "cpu":
+        return module_planner(model)
+    model.eval()
+
+    def plan(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        with torch.no_grad():
+            out = model(**{k: torch.from_numpy(np.ascontiguousarray(batch[k])).to(device) for k in INPUT_KEYS})
+        return {k: getattr(out, k).cpu().numpy() for k in TRAJECTORY_KEYS}
+
+    return plan
+
+
 class EMA:
     """Exponential moving average of weights and float buffers (MEGVII EMA hook).
 
@@ -121,11 +186,16 @@ class EMA:
         self.updates += 1
         d = self.current_decay()
         src = model.state_dict()
+        floats, sources = [], []
         for key, value in self.model.state_dict().items():
             if value.dtype.is_floating_point:
-                value.mul_(d).add_(src[key].detach(), alpha=1.0 - d)
+                floats.append(value)
+                sources.append(src[key].detach())
             else:
                 value.copy_(src[key])
+        # one fused kernel per tensor group on CUDA; on the CPU the per-tensor mul_ and add_
+        torch._foreach_mul_(floats, d)
+        torch._foreach_add_(floats, sources, alpha=1.0 - d)
 
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
@@ -258,8 +328,8 @@ def progress_line(step: int, total: int, done: int, elapsed_s: float, batch_size
     )
 
 
-def machine_description() -> dict[str, Any]:
-    """The machine a run's compute was spent on (for ``summary.json``)."""
+def machine_description(device: torch.device | None = None) -> dict[str, Any]:
+    """The machine a run's compute was spent on (for ``summary.json``), and the device it trained on."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -268,14 +338,19 @@ def machine_description() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    return {
+    out = {
         "cpu": cpu,
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "torch": torch.__version__,
+        "device": str(device or torch.device("cpu")),
     }
+    if device is not None and device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(device)
+        out["cuda"] = torch.version.cuda
+    return out
 
 
 class Subset(Sequence):
@@ -314,8 +389,12 @@ class Trainer:
 
     Args:
         val_samples: validation samples for the evaluations during training (None: none).
+        fresh: remove the run's files first and start over.
         clock: seconds, monotonic (injected in tests).
         log: where progress lines go.
+        device: where the model, optimiser state, EMA and batches live (``cpu``,
+            ``cuda``, ``cuda:N``; :func:`resolve_device` checks it). Not part of the run's
+            identity: like ``threads``, it changes float rounding, not the recipe.
     """
 
     def __init__(
@@ -328,8 +407,10 @@ class Trainer:
         fresh: bool = False,
         clock: Callable[[], float] = time.perf_counter,
         log: Callable[[str], None] = print,
+        device: str | torch.device = "cpu",
     ):
         self.cfg, self.tc, self.samples = cfg, tc, samples
+        self.device = resolve_device(str(device))
         self.val_samples = eval_subset(val_samples, tc.eval_samples) if val_samples is not None else None
         self.clock, self.log = clock, log
         self.out_dir = Path(out_dir)
@@ -339,13 +420,18 @@ class Trainer:
                 (self.out_dir / name).unlink(missing_ok=True)
         if tc.threads:
             torch.set_num_threads(tc.threads)
-        torch.manual_seed(tc.seed)
+        if self.device.type == "cuda":  # float32 as on the CPU: TF32 would change the recipe's arithmetic
+            torch.backends.cuda.matmul.allow_tf32 = False
+            torch.backends.cudnn.allow_tf32 = False
+            torch.cuda.set_device(self.device)
+        torch.manual_seed(tc.seed)  # every device's generator
         np.random.seed(tc.seed)
         random.seed(tc.seed)
         self.identity = run_identity(cfg, tc, len(samples))
         self.model = ResWorld(cfg).train()
         if tc.channels_last:
             self.model.to(memory_format=torch.channels_last)
+        self.model.to(self.device)  # initialised on the CPU: the same weights on every device
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.ema = EMA(self.model, tc.ema_decay, tc.ema_ramp)
         self.state = TrainState()
@@ -365,11 +451,13 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "step": self.state.step,
             "torch_rng": torch.get_rng_state(),
+            # dropout's generator on CUDA (empty on the CPU, where torch_rng is that generator)
+            "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else torch.empty(0, dtype=torch.uint8),
             "identity": json.dumps(self.identity, sort_keys=True),
             "train_seconds": self.state.train_seconds,
         }
         tmp = self.out_dir / "last.pt.tmp"
-        torch.save(blob, tmp)
+        torch.save(to_cpu(blob), tmp)
         tmp.replace(self.out_dir / "last.pt")
 
     def _load(self, path: Path) -> None:
@@ -382,6 +470,9 @@ class Trainer:
         self.state.step = int(blob["step"])
         self.state.train_seconds = float(blob.get("train_seconds", 0.0))
         torch.set_rng_state(blob["torch_rng"])
+        cuda_rng = blob.get("cuda_rng")
+        if self.device.type == "cuda" and cuda_rng is not None and cuda_rng.numel():
+            torch.cuda.set_rng_state(cuda_rng, self.device)
         self.state.history = self._read_rows("log.jsonl")
         self.state.evals = self._read_rows("eval_log.jsonl")
 
@@ -414,39 +505,47 @@ class Trainer:
         """Train to ``tc.steps`` (or pause at ``stop_at`` with a resumable checkpoint)."""
         tc = self.tc
         end = tc.steps if stop_at is None else min(stop_at, tc.steps)
-        meta = {"model_config": self.cfg.to_dict(), "train_config": asdict(tc), "samples": len(self.samples)}
+        meta = {"model_config": self.cfg.to_dict(), "train_config": asdict(tc), "samples": len(self.samples), "device": str(self.device)}
         (self.out_dir / "run.json").write_text(json.dumps(meta, indent=2))
         if progress and self.resumed_from is not None:
             self.log(f"resuming {self.out_dir} at step {self.resumed_from}/{tc.steps}")
         started = mark = self.clock()  # this invocation; the last addition to train_seconds
         seconds_before, done = self.state.train_seconds, 0
         self.eval_seconds = 0.0
+        batches = self._batches(self.state.step, end)
+        pending: list[tuple[int, float, torch.Tensor]] = []  # steps whose numbers are still on the device
         while self.state.step < end:
             step = self.state.step
             lr = lr_at(step, tc)
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
-            batch = collate([self.samples[i] for i in self.order[step]])
+            batch = next(batches)
             losses = step_loss(self.model, batch, tc.depth_loss, tc.history_grad)
             self.optimizer.zero_grad(set_to_none=True)
             losses.total.backward()
-            grad_norm = float(nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip))
+            grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
             self.optimizer.step()
             self.ema.update(self.model)
             self.state.step += 1
             done += 1
-            row = {"step": self.state.step, "lr": lr, "grad_norm": grad_norm}
-            row.update({k: float(v.detach()) for k, v in losses._asdict().items()})
-            self.state.history.append(row)
-            if progress and (self.state.step % max(tc.log_every, 1) == 0 or self.state.step == end):
+            pending.append((self.state.step, lr, torch.stack([grad_norm.detach(), *(v.detach() for v in losses)])))
+            log_now = progress and (self.state.step % max(tc.log_every, 1) == 0 or self.state.step == end)
+            eval_now = bool(tc.eval_every) and self.state.step % tc.eval_every == 0 and self.state.step < tc.steps
+            save_now = self.state.step % tc.checkpoint_every == 0 or self.state.step == tc.steps
+            # reading a number back waits for the device: on CUDA only when one is needed
+            if log_now or eval_now or save_now or self.state.step == end or self.device.type == "cpu":
+                self._read_back(pending, ("grad_norm", *losses._fields))
+            if log_now:
+                row = self.state.history[-1]
                 self.log(progress_line(self.state.step, tc.steps, done, self.clock() - started, tc.batch_size, row))
-            if tc.eval_every and self.state.step % tc.eval_every == 0 and self.state.step < tc.steps:
+            if eval_now:
                 self._evaluate(progress)
-            if self.state.step % tc.checkpoint_every == 0 or self.state.step == tc.steps:
+            if save_now:
                 now = self.clock()
                 self.state.train_seconds, mark = self.state.train_seconds + now - mark, now
                 self._write_logs()
                 self._save()
+        batches.close()  # its thread, if any, ends here
         self.state.train_seconds += self.clock() - mark
         self._write_logs()
         if self.state.step < tc.steps:  # paused
@@ -462,12 +561,43 @@ class Trainer:
         self._plot()
         return self.ema.model
 
+    def _batches(self, start: int, end: int) -> Iterator[dict[str, torch.Tensor]]:
+        """The batches of steps ``start`` to ``end - 1``, on the device.
+
+        On the CPU each is assembled when its step asks for it. On CUDA a thread
+        assembles the next one in pinned memory while the current step runs, and the
+        copy to the GPU does not wait for the host.
+        """
+        if self.device.type == "cpu":
+            for step in range(start, end):
+                yield collate([self.samples[i] for i in self.order[step]])
+            return
+
+        def pinned(step: int) -> dict[str, torch.Tensor]:
+            return {k: v.pin_memory() for k, v in collate([self.samples[i] for i in self.order[step]]).items()}
+
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            ahead = pool.submit(pinned, start) if start < end else None
+            for step in range(start, end):
+                batch = ahead.result()
+                ahead = pool.submit(pinned, step + 1) if step + 1 < end else None
+                yield {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+
+    def _read_back(self, pending: list[tuple[int, float, torch.Tensor]], names: tuple[str, ...]) -> None:
+        """Append the pending steps' rows (step, lr, then ``names``) to the history: one copy from the device."""
+        if not pending:
+            return
+        values = torch.stack([v for _, _, v in pending]).tolist()
+        for (step, lr, _), row_values in zip(pending, values):
+            self.state.history.append({"step": step, "lr": lr, **dict(zip(names, row_values))})
+        pending.clear()
+
     def _evaluate(self, progress: bool) -> None:
         """Validation metrics of the EMA model (final and prior trajectory) at this step."""
-        from model.evaluate import evaluate, module_planner
+        from model.evaluate import evaluate
 
         begin = self.clock()
-        result = evaluate(module_planner(self.ema.model), self.val_samples)
+        result = evaluate(device_planner(self.ema.model, self.device), self.val_samples)
         row: dict[str, float] = {"step": self.state.step, "samples": result["samples"]}
         for r in result["rows"]:
             if r["method"] in ("model", "prior"):
@@ -514,7 +644,7 @@ class Trainer:
                 "eval_seconds": round(self.eval_seconds, 3),
             },
             "evaluations": len(self.state.evals),
-            "machine": machine_description(),
+            "machine": machine_description(self.device),
         }
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
