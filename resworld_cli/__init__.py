@@ -29,6 +29,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "example-request": ("clients.example", "write a POST /v1/plan body for one synthetic frame"),
     "loadtest": ("clients.loadtest.cli", "perf_analyzer-style load test of a running service"),
     "replay-nuscenes": ("clients.replay.cli", "stream a nuScenes scene to the service and report L2"),
+    "record": ("clients.record", "record a session's watch stream to an MCAP file for Foxglove Studio"),
     "drive": ("resworld_drive.cli", "drive the served planner and its baselines closed loop; NAVSIM PDMS, Bench2Drive DS"),
     "bench": ("bench.cli", "run the benchmark suite (docs/BENCHMARKS.md), or `bench soak` / `bench fleet` (docs/SOAK.md, docs/FLEET.md)"),
 }
