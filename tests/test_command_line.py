@@ -123,7 +123,7 @@ def test_the_shared_concepts_are_spelled_where_they_are_used():
     assert takers("--checkpoint", ("export", "eval", "demo", "bench")) == {"resworld export", "resworld eval", "resworld demo", "resworld bench"}
     assert takers("--model-dir", ("serve", "fleet", "eval", "quantize", "demo", "bench")) == {
         "resworld serve", "resworld fleet", "resworld eval", "resworld quantize", "resworld demo", "resworld bench soak",
-        "resworld bench fleet",
+        "resworld bench fleet", "resworld bench chaos",
     }  # fmt: skip
 
 

@@ -63,15 +63,17 @@ class Console:
 
     def __init__(self, page):
         self.phase = "start"
-        self.errors: list[tuple[str, str]] = []
-        page.on("console", lambda m: m.type == "error" and self.errors.append((self.phase, m.text)))
-        page.on("pageerror", lambda e: self.errors.append((self.phase, f"page error: {e}")))
+        self.errors: list[tuple[str, str, str]] = []
+        page.on("console", lambda m: m.type == "error" and self.errors.append((self.phase, m.text, m.location.get("url", ""))))
+        page.on("pageerror", lambda e: self.errors.append((self.phase, f"page error: {e}", "")))
 
     def unexpected(self) -> list[tuple[str, str]]:
         return [
             (phase, text)
-            for phase, text in self.errors
+            for phase, text, url in self.errors
             if not (phase == "restart" and not text.startswith("page error") and any(n in text for n in RESTART_NOISE))
+            # the page's look-up of a session the server does not know yet (it then says "not found")
+            and not (" 404 " in text and urlsplit(url).path.startswith("/v1/sessions/"))
         ]
 
 
@@ -79,9 +81,15 @@ def _shown(page, testid: str) -> str:
     return page.locator(f'[data-testid="{testid}"]').inner_text()
 
 
+def _final_waypoints(page) -> list:
+    # the JSON sits in a collapsed <details> (the plan table shows the numbers): its text, not innerText
+    return json.loads(page.locator('[data-testid="final-waypoints"]').text_content())
+
+
 def _wait_timestamp(page, timestamp: float, timeout_ms: float = 30_000) -> None:
+    # the cell shows "12.50 s"; data-timestamp holds the frame's timestamp exactly
     page.wait_for_function(
-        "(t) => Number(document.querySelector('[data-testid=\"frame-timestamp\"]').textContent) === t",
+        "(t) => Number(document.querySelector('[data-testid=\"frame-timestamp\"]').dataset.timestamp) === t",
         arg=timestamp,
         timeout=timeout_ms,
     )
@@ -90,6 +98,13 @@ def _wait_timestamp(page, timestamp: float, timeout_ms: float = 30_000) -> None:
 def _wait_state(page, state: str, timeout_ms: float = 30_000) -> None:
     page.wait_for_function(
         "(s) => document.querySelector('[data-testid=\"status\"]').dataset.state === s", arg=state, timeout=timeout_ms
+    )
+
+
+def _wait_watching(page, timeout_ms: float = 30_000) -> None:
+    """The watch socket is open ("live" needs frames arriving)."""
+    page.wait_for_function(
+        "() => document.querySelector('[data-testid=\"status\"]').dataset.socket === 'open'", timeout=timeout_ms
     )
 
 
@@ -130,17 +145,18 @@ def test_viewer_follows_a_session_through_reset_and_restart(browser, warp_model,
     first = ServerProcess(warp_model.model_dir, SERVER_SETTINGS)
     with first:
         page.goto(f"{first.url}/viewer?session_id={SESSION}")
-        _wait_state(page, "live")
+        _wait_watching(page)
         # the watch stream carries the session key where routers that hash a query parameter look
         assert sockets and all(parse_qs(urlsplit(url).query)["session_id"] == [SESSION] for url in sockets), sockets
         replies = _stream(first.url, scene_frames, 0, 6)
         last = replies[-1]
         _wait_timestamp(page, last.timestamp)
+        _wait_state(page, "live")
 
         # what the page shows is the API's reply for that frame
         assert _shown(page, "session-id") == SESSION
         assert _shown(page, "command") == last.command
-        assert json.loads(_shown(page, "final-waypoints")) == last.final_waypoints
+        assert _final_waypoints(page) == last.final_waypoints
         assert float(_shown(page, "total-ms")) == pytest.approx(last.timing.total_ms, abs=0.006)
         assert page.locator('[data-testid="cameras"] img').count() == len(warp_model.cameras)
 
@@ -163,17 +179,17 @@ def test_viewer_follows_a_session_through_reset_and_restart(browser, warp_model,
         (reset,) = _stream(first.url, scene_frames, 0, 1, reset=True)
         _wait_timestamp(page, reset.timestamp)
         assert _shown(page, "reset-reason") == "client_reset"
-        assert json.loads(_shown(page, "final-waypoints")) == reset.final_waypoints
+        assert _final_waypoints(page) == reset.final_waypoints
         assert console.unexpected() == []
 
         console.phase = "restart"
     _wait_state(page, "reconnecting")
     with ServerProcess(warp_model.model_dir, SERVER_SETTINGS, port=first.port) as second:
-        _wait_state(page, "live", timeout_ms=60_000)
+        _wait_watching(page, timeout_ms=60_000)
         console.phase = "after"
         replies = _stream(second.url, scene_frames, 6, 9)
         _wait_timestamp(page, replies[-1].timestamp)
-        assert json.loads(_shown(page, "final-waypoints")) == replies[-1].final_waypoints
+        assert _final_waypoints(page) == replies[-1].final_waypoints
         assert _shown(page, "reset-reason") == "none"
         first_after = replies[0]
         assert first_after.history.reset and first_after.history.reset_reason == "session_start"
@@ -191,12 +207,13 @@ def test_viewer_lists_live_sessions_and_links_to_them(browser, warp_model, scene
         link = page.locator('[data-testid="sessions"] a', has_text="listed-1")
         link.wait_for(timeout=30_000)
         link.click()
-        _wait_state(page, "live")
+        page.wait_for_url("**session_id=listed-1**", timeout=30_000)
+        _wait_watching(page)
         assert "session_id=listed-1" in page.url and "token=s3cret" in page.url
         with ResWorldClient(server.url, api_key="s3cret") as client:
             reply = client.plan(frame_from_world(scene_frames[1], session_id="listed-1"))
         _wait_timestamp(page, reply.timestamp)
-        assert json.loads(_shown(page, "final-waypoints")) == reply.final_waypoints
+        assert _final_waypoints(page) == reply.final_waypoints
 
         # a wrong token is refused for good: an error, no reconnect loop
         page.goto(f"{server.url}/viewer?session_id=listed-1&token=wrong")
