@@ -59,6 +59,6 @@ def test_the_fleet_and_soak_runs_are_bench_subcommands():
     assert vars(again) == vars(args)
     args = parser.parse_args(["soak", "--soak-s", "20", "--json", "/tmp/s.json"])
     assert args.run == "soak" and (args.soak_s, args.json) == (20.0, "/tmp/s.json")
-    assert fleet.command_line(parser.parse_args(["fleet"])).startswith("resworld bench fleet --model-dir artifacts/tiny")
+    assert fleet.command_line(parser.parse_args(["fleet"])).startswith("resworld bench fleet --model-dir weights/tiny-export")
     assert parser.parse_args(soak.command_line(args).split()[2:]) == args
     assert parser.parse_args(["--smoke", "--json", "b.json"]).run is None  # the suite, as before
