@@ -324,3 +324,15 @@ def assert_matches_offline(result: dict[str, Any], ref: Reference, i: int, atol:
     used = [slot["timestamp"] for slot in result["history"]["frames"]]
     assert used == [ref.frames[k].timestamp for k in ref.slots[i]]
     assert [slot["stand_in"] for slot in result["history"]["frames"][1:]] == [k == i for k in ref.slots[i][1:]]
+
+
+@pytest.fixture(scope="module")
+def programs() -> None:
+    """The fleet's programs (Debian's nginx and redis-server): missing, the test fails rather than skips."""
+    from resworld_fleet.router import MissingProgram, find_program
+
+    for name in ("nginx", "redis-server"):
+        try:
+            find_program(name, name)
+        except MissingProgram as exc:
+            pytest.fail(str(exc))

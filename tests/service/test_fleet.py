@@ -17,17 +17,8 @@ from websockets.sync.client import connect
 from resworld_fleet import supervisor as fleet_module
 from resworld_fleet.supervisor import FleetConfig
 from resworld_fleet.process import ROOT, die_with_parent, free_port
-from resworld_fleet.router import MissingProgram, find_program
+from resworld_fleet.router import MissingProgram
 from tests.service.conftest import drive, frame_json
-
-
-@pytest.fixture(scope="module")
-def programs() -> None:
-    for name in ("nginx", "redis-server"):
-        try:
-            find_program(name, name)
-        except MissingProgram as exc:
-            pytest.fail(str(exc))
 
 
 def _alive(pid: int) -> bool:

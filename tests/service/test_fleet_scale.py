@@ -21,21 +21,11 @@ import numpy as np
 import pytest
 
 from resworld_fleet.process import ROOT, die_with_parent, free_port
-from resworld_fleet.router import MissingProgram, find_program
 from tests.service.conftest import drive, frame_json
 
 SESSIONS = [f"scale-{i}" for i in range(4)]
 PROBES = [f"probe-{i}" for i in range(64)]  # session ids only looked up: where the ring puts them
 CYCLE = 24  # frames of the drive; a session that reaches the end starts it over (a pose jump: its history resets)
-
-
-@pytest.fixture(scope="module")
-def programs() -> None:
-    for name in ("nginx", "redis-server"):
-        try:
-            find_program(name, name)
-        except MissingProgram as exc:
-            pytest.fail(str(exc))
 
 
 def _read_state(path: Path) -> dict | None:
