@@ -11,6 +11,7 @@ already on ``--port`` is an error, not a target. Ctrl-C stops the stream and the
 from __future__ import annotations
 
 import argparse
+import heapq
 import itertools
 import sys
 import time
@@ -62,15 +63,24 @@ def stream_scenes(
     clock: Callable[[], float] = time.monotonic,
     log: Callable[[str], None] = print,
 ) -> int:
-    """Send every frame of ``scenes`` synthetic scenes at their own pace; returns the frames sent.
+    """Send every frame of ``scenes`` synthetic scenes at their own pace, all scenes together; returns the frames sent.
 
-    Scene ``i`` is session ``demo-i``; each pass over a scene starts with ``reset`` so its
-    clock may restart. ``sleep`` and ``clock`` pace the frames (tests pass their own).
+    Scene ``i`` is session ``demo-i``. The scenes play side by side: one schedule merges
+    their frames by time since the pass began, so every session has frames from the first
+    second (a viewer opened on any of them shows one at once). Each pass over a scene
+    starts with ``reset`` so its clock may restart. ``sleep`` and ``clock`` pace the frames
+    (tests pass their own).
     """
     from clients import ResWorldClient
     from clients.sdk import frame_from_world
     from resworld_data.world import RenderConfig, Scene
     from resworld_data.world.cli import stream_name
+
+    def schedule(i: int, scene: Scene):
+        first_t = None
+        for frame in scene.frames(stream_name(frame_rate_hz), render=render):
+            first_t = frame.timestamp if first_t is None else first_t
+            yield frame.timestamp - first_t, i, frame
 
     with ResWorldClient(url) as client:
         model = client.model()
@@ -78,18 +88,16 @@ def stream_scenes(
         worlds = [Scene.generate(seed=(7, i), duration_s=duration_s) for i in range(scenes)]
         sent = 0
         for lap in itertools.count() if loops <= 0 else range(loops):
-            for i, scene in enumerate(worlds):
+            start = clock()
+            for offset, i, frame in heapq.merge(*(schedule(i, w) for i, w in enumerate(worlds)), key=lambda item: item[:2]):
+                wait = start + offset - clock()
+                if wait > 0:
+                    sleep(wait)
                 session = f"demo-{i}"
-                start, first_t = clock(), None
-                for frame in scene.frames(stream_name(frame_rate_hz), render=render):
-                    first_t = frame.timestamp if first_t is None else first_t
-                    wait = start + (frame.timestamp - first_t) - clock()
-                    if wait > 0:
-                        sleep(wait)
-                    reply = client.plan(frame_from_world(frame, session_id=session, reset=frame.index == 0))
-                    sent += 1
-                    if frame.index == 0:
-                        log(f"pass {lap + 1}, {session}: {reply.command}, {reply.timing.total_ms:.1f} ms per frame")
+                reply = client.plan(frame_from_world(frame, session_id=session, reset=frame.index == 0))
+                sent += 1
+                if frame.index == 0:
+                    log(f"pass {lap + 1}, {session}: {reply.command}, {reply.timing.total_ms:.1f} ms per frame")
         return sent
 
 

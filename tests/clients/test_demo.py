@@ -41,6 +41,19 @@ def test_demo_streams_each_scene_at_its_own_pace_and_restarts_each_pass(tiny_mod
     assert len(lines) == 2 and lines[0].startswith("pass 1, demo-0:")
 
 
+def test_demo_streams_its_scenes_together(tiny_model_dir):
+    """Every session has frames from the start: the scenes' frames interleave by time, not one scene after another."""
+    fake = FakeTime()
+    lines: list[str] = []
+    with ServerProcess(tiny_model_dir, {"RESWORLD_INTRA_OP_THREADS": "2", "RESWORLD_MAX_BATCH_SIZE": "2"}) as server:
+        sent = stream_scenes(server.url, scenes=2, frame_rate_hz=2.0, duration_s=3.0, loops=1, sleep=fake.sleep, clock=fake.clock, log=lines.append)
+        seen = [httpx.get(f"{server.url}/v1/sessions/demo-{i}", timeout=30).json()["frames_seen"] for i in range(2)]
+    assert seen[0] == seen[1] and sum(seen) == sent
+    # one wait per time step, shared by both sessions (one after another would wait twice as often)
+    assert len(fake.slept) == seen[0] - 1 and all(abs(s - 0.5) < 1e-6 for s in fake.slept)
+    assert [line.split(":")[0] for line in lines] == ["pass 1, demo-0", "pass 1, demo-1"]  # both start at once
+
+
 class _Impostor(http.server.BaseHTTPRequestHandler):
     """Another service on the demo's port: ready, and counting what is sent to it."""
 
