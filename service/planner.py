@@ -242,9 +242,9 @@ class PlanService:
             versions=dict(m.versions),
         )
 
-    def list_sessions(self) -> SessionList:
-        """The live sessions of this replica (its hot copies)."""
-        out = []
+    async def list_sessions(self) -> SessionList:
+        """The live sessions: this replica's hot copies, and with a shared store every other replica's too."""
+        out, limit = [], self.settings.max_listed_sessions
         for sid in self.store.ids():
             state = self.store.get(sid)  # an expired idle session is evicted on the way
             if state is not None:
@@ -254,7 +254,17 @@ class PlanService:
                         session_id=sid, last_timestamp=h.last_timestamp, history_length=len(h.entries), watchers=self.watch.watchers(sid)
                     )
                 )
-        return SessionList(sessions=out)
+        listed = await self.replication.listed(limit)
+        if listed is None:
+            return SessionList(sessions=out[:limit], truncated=len(out) > limit)
+        stored, more = listed
+        here = {s.session_id for s in out}
+        out += [
+            SessionSummary(session_id=s.session_id, last_timestamp=s.last_timestamp, history_length=s.history_length,
+                           watchers=self.watch.watchers(s.session_id), held_here=False)
+            for s in stored if s.session_id not in here
+        ]  # fmt: skip
+        return SessionList(sessions=out[:limit], scope="fleet", truncated=more or len(out) > limit)
 
     async def session_info(self, session_id: str, digest: bool = False) -> SessionInfo | None:
         """A session as this replica holds it, else as the shared store holds it (any replica answers)."""

@@ -43,7 +43,7 @@ from typing import Awaitable, Literal, TypeVar
 from service.errors import Conflict, Unavailable
 from service.metrics import Metrics
 from service.sessions import History, SessionState, SessionStore, Stamp
-from service.store import Head, HistoryStore, StoreConflict, StoreError, StoreHealth, Stored
+from service.store import Head, HistoryStore, Listed, StoreConflict, StoreError, StoreHealth, Stored
 
 log = logging.getLogger("resworld.service")
 
@@ -133,6 +133,11 @@ class Replication:
     async def delete(self, session_id: str, lineage: str | None) -> bool:
         """The store's half of a DELETE (``lineage``: the hot copy's); True when the store had the session."""
         return False
+
+    async def listed(self, limit: int) -> tuple[list[Listed], bool] | None:
+        """The sessions of every replica, as the shared store lists them (at most ``limit``, and whether
+        there are more); None without a shared store, or while it is unreachable."""
+        return None
 
     async def close(self) -> None:
         await self.store.close()
@@ -320,6 +325,17 @@ class SharedReplication(Replication):
         except StoreError as exc:
             self._failed("read", exc)
         return None
+
+    async def listed(self, limit: int) -> tuple[list[Listed], bool] | None:
+        if not self.health.may_try():
+            return None
+        try:
+            listed = await self._timed("read", self.store.sessions(limit))
+        except StoreError as exc:
+            self._failed("read", exc)
+            return None
+        self._ok()
+        return listed
 
     async def delete(self, session_id: str, lineage: str | None) -> bool:
         try:

@@ -405,13 +405,19 @@ class SessionSummary(_Wire):
     session_id: str
     last_timestamp: float | None = Field(description="timestamp of the newest frame (s)")
     history_length: int = Field(description="cached frames")
-    watchers: int = Field(description="open watch connections of this session")
+    watchers: int = Field(description="open watch connections of this session on the replica that answers")
+    held_here: bool = Field(True, description="the replica that answers holds the session (false: another replica, known from the store)")
 
 
 class SessionList(_Wire):
-    """The live sessions of the replica that answers (behind a router: that replica's share)."""
+    """The live sessions: with a shared history store every replica's (the store lists them), else this replica's."""
 
     sessions: list[SessionSummary]
+    scope: Literal["replica", "fleet"] = Field(
+        "replica", description="fleet: every replica's sessions (the shared store answered); replica: this replica's only "
+        "(no shared store, or it is unreachable)"
+    )
+    truncated: bool = Field(False, description="more sessions exist than listed (the list stops at max_listed_sessions)")
 
 
 class ModelInfo(_Wire):

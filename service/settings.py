@@ -136,6 +136,7 @@ class Settings(BaseSettings):
         "redis://host:port/db (also rediss://, unix://, valkey://) for one Redis or Valkey server, "
         "redis+cluster://host:port[,host:port...] (also rediss+cluster://) for a Redis or Valkey Cluster",
     )
+    max_listed_sessions: int = Field(1000, gt=0, description="sessions GET /v1/sessions lists at most (then truncated: true)")
     store_timeout_s: float = Field(0.5, gt=0, description="per store command; a slower store counts as down")
     store_retry_max_s: float = Field(10.0, gt=0, description="longest backoff between tries while the store is down")
     replica_id: str | None = Field(

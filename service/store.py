@@ -69,6 +69,15 @@ class Head:
     tombstone: str | None = None
 
 
+@dataclass(frozen=True)
+class Listed:
+    """A session as a store lists it: no history loaded, only what its metadata says."""
+
+    session_id: str
+    last_timestamp: float | None
+    history_length: int
+
+
 class HistoryStore(abc.ABC):
     """Session history outside a request: the interface every implementation passes the same tests for.
 
@@ -106,6 +115,10 @@ class HistoryStore(abc.ABC):
     def released(self, session_id: str) -> None:
         """This process dropped its hot copy (evicted or deleted). An unshared store drops the
         session with it (it was the only copy); a shared one keeps it for other replicas."""
+
+    @abc.abstractmethod
+    async def sessions(self, limit: int) -> tuple[list[Listed], bool]:
+        """The sessions the store holds, at most ``limit`` of them, and whether it holds more."""
 
     async def ping(self) -> None:
         """Raise :class:`StoreError` unless the store answers."""
@@ -151,6 +164,10 @@ class LocalHistoryStore(HistoryStore):
         if gone is not None:
             self._tombstones[session_id] = gone
         return stored is not None
+
+    async def sessions(self, limit: int) -> tuple[list[Listed], bool]:
+        listed = [Listed(sid, stored.history.last_timestamp, len(stored.history.entries)) for sid, stored in self._sessions.items()]
+        return listed[:limit], len(listed) > limit
 
     def released(self, session_id: str) -> None:
         self._sessions.pop(session_id, None)
@@ -526,6 +543,30 @@ class RedisHistoryStore(HistoryStore):
         keys = [key + ":meta", key + ":deleted"]
         removed = await self._call("delete", self._run_script, _DELETE, [], keys, [lineage or "", self.ttl_ms])
         return bool(removed)
+
+    async def sessions(self, limit: int) -> tuple[list[Listed], bool]:
+        return await self._call("read", self._run_sessions, limit)
+
+    def _run_sessions(self, limit: int) -> tuple[list[Listed], bool]:
+        """A SCAN over this model's metadata keys (every master of a cluster), then their frame lists in one pipeline."""
+        client = self._redis()
+        keys: list[bytes] = []
+        for key in client.scan_iter(match=self.prefix + ":{*}:meta", count=1000):
+            keys.append(key)
+            if len(keys) > limit:
+                break
+        more, keys = len(keys) > limit, keys[:limit]
+        pipe = client.pipeline(transaction=False)
+        for key in keys:
+            pipe.hget(key, "frames")
+        listed = []
+        for key, frames in zip(keys, pipe.execute()):
+            if frames is None:  # expired between the two round trips
+                continue
+            session_id = key.decode()[len(self.prefix) + 2 : -len("}:meta")]
+            entries = stored_frames({"frames": frames.decode()})
+            listed.append(Listed(session_id, float(entries[-1][0]) if entries else None, len(entries)))
+        return listed, more
 
     async def close(self) -> None:
         if self._client is not None:

@@ -17,8 +17,9 @@ def sessions_router(auth: list[Any]) -> APIRouter:
 
     @router.get("/v1/sessions", response_model=SessionList, responses=error_responses(401), dependencies=auth)
     async def list_sessions(request: Request) -> SessionList:
-        """The live sessions of this replica (its hot copies), newest timestamp and watchers of each."""
-        return plan_service(request).list_sessions()
+        """The live sessions, newest timestamp and watchers of each: with a shared history store every
+        replica's (``scope: fleet``), else this replica's hot copies (``scope: replica``)."""
+        return await plan_service(request).list_sessions()
 
     @router.get("/v1/sessions/{session_id}", response_model=SessionInfo, responses=error_responses(401, 404, 422), dependencies=auth)
     async def get_session(request: Request, session_id: SessionPath, digest: bool = Query(False)) -> SessionInfo:

@@ -530,3 +530,37 @@ def test_a_session_gone_between_head_and_load_starts_afresh_on_a_replica_without
     s = SessionState("gone", 0.0, 0.0)
     assert run(replication.sync(s)) == "none"
     assert s.stamp is None and not s.history.entries and replication.degraded() is None
+
+
+def test_a_store_lists_its_sessions_up_to_a_limit(make_store, run):
+    store = make_store()
+    assert run(store.sessions(10)) == ([], False)
+    run(store.commit("a", None, History(), grow(History(), [0.0, 0.5]), L1))
+    run(store.commit("b", None, History(), grow(History(), [3.0]), Stamp.mint(1_700_000_001.0)))
+    listed, more = run(store.sessions(10))
+    assert not more and sorted((s.session_id, s.last_timestamp, s.history_length) for s in listed) == [("a", 0.5, 2), ("b", 3.0, 1)]
+    one, more = run(store.sessions(1))
+    assert len(one) == 1 and more
+
+
+def test_every_replica_lists_the_fleets_sessions(replicas, warp_model):
+    a, b = replicas
+    f = drive(warp_model.cfg, [0.0, 0.5], seed=24)
+    for frame in f:
+        plan(a, frame, warp_model.cameras, "on-a")
+    plan(b, f[0], warp_model.cameras, "on-b")
+    for client, here in ((a, "on-a"), (b, "on-b")):
+        body = client.get("/v1/sessions").json()
+        assert body["scope"] == "fleet" and not body["truncated"]
+        rows = {s["session_id"]: s for s in body["sessions"]}
+        assert set(rows) == {"on-a", "on-b"}
+        assert [sid for sid, s in rows.items() if s["held_here"]] == [here]
+    assert {k: v for k, v in rows["on-a"].items() if k != "held_here"} == {
+        "session_id": "on-a", "last_timestamp": 0.5, "history_length": 2, "watchers": 0}
+
+
+def test_without_a_reachable_store_the_list_is_this_replicas(warp_model, client_factory):
+    client = client_factory(warp_model.model_dir, max_batch_size=2, store_url=f"redis://127.0.0.1:{free_port()}/0", store_timeout_s=0.2)
+    plan(client, drive(warp_model.cfg, [0.0], seed=25)[0], warp_model.cameras, "alone")
+    body = client.get("/v1/sessions").json()
+    assert body["scope"] == "replica" and [s["session_id"] for s in body["sessions"]] == ["alone"]

@@ -35,6 +35,7 @@ from tests.service.test_store import (  # noqa: F401  (collected here: the inter
     test_delete_leaves_a_tombstone_naming_the_newest_lineage,
     test_keys_carry_the_model_hash,
     test_racing_writers_commit_exactly_once,
+    test_a_store_lists_its_sessions_up_to_a_limit,
     test_released_hot_copy_drops_only_an_unshared_store,
 )
 
@@ -424,3 +425,13 @@ def test_a_stream_through_the_service_survives_a_master_killed_mid_stream(cluste
     mine = info(a, "storm")
     assert theirs["source"] == "store" and theirs["digest"] == mine["digest"] and theirs["frames_seen"] == len(ref.frames)
     heal(cluster, master)
+
+
+def test_the_cluster_lists_the_sessions_of_every_master(make_store, run):
+    """SCAN goes to every master: sessions whose slots three different masters own are all listed."""
+    store = make_store()
+    ids = [f"listed-{i}" for i in range(24)]  # 24 hash tags spread over the three masters' slot ranges
+    for sid in ids:
+        run(store.commit(sid, None, History(), grow(History(), [0.0]), L1))
+    listed, more = run(store.sessions(100))
+    assert not more and sorted(s.session_id for s in listed) == sorted(ids)

@@ -206,6 +206,7 @@ def test_viewer_lists_live_sessions_and_links_to_them(browser, warp_model, scene
         page.goto(f"{server.url}/viewer?token=s3cret")
         link = page.locator('[data-testid="sessions"] a', has_text="listed-1")
         link.wait_for(timeout=30_000)
+        assert _shown(page, "sessions-scope") == "This replica's sessions."  # no shared store: the list says whose
         link.click()
         page.wait_for_url("**session_id=listed-1**", timeout=30_000)
         _wait_watching(page)

@@ -752,7 +752,11 @@
     try {
       reply = await fetch("/v1/sessions", { headers: authHeaders(), cache: "no-store" });
       if (!reply.ok) return;
-      listed = (await reply.json()).sessions;
+      const body = await reply.json();
+      listed = body.sessions;
+      $("sessions-scope").textContent =
+        (body.scope === "fleet" ? "Every replica's sessions (from the history store)" : "This replica's sessions") +
+        (body.truncated ? ", the first " + listed.length : "") + ".";
     } catch (err) {
       return; // the server is away; the watch stream's status says so
     }
