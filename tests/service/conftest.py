@@ -336,3 +336,20 @@ def programs() -> None:
             find_program(name, name)
         except MissingProgram as exc:
             pytest.fail(str(exc))
+
+
+def fleet_process(model_dir: Path, state_file: Path, port: int, replicas: int = 2):
+    """``resworld fleet`` of ``replicas`` one-thread replicas as its own process, output piped; TERM if the
+    test process dies (the fleet then stops its children as on any SIGTERM)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from resworld_fleet.process import ROOT, die_with_parent
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="1", RESWORLD_DECODE_THREADS="1")
+    cmd = [sys.executable, "-m", "resworld_cli", "fleet", "--model-dir", str(model_dir),
+           "--replicas", str(replicas), "--port", str(port), "--state-file", str(state_file)]  # fmt: skip
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=die_with_parent(signal.SIGTERM))  # fmt: skip

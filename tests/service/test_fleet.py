@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,9 +15,9 @@ from websockets.sync.client import connect
 
 from resworld_fleet import supervisor as fleet_module
 from resworld_fleet.supervisor import FleetConfig
-from resworld_fleet.process import ROOT, die_with_parent, free_port
+from resworld_fleet.process import free_port
 from resworld_fleet.router import MissingProgram
-from tests.service.conftest import drive, frame_json
+from tests.service.conftest import drive, fleet_process, frame_json
 
 
 def _alive(pid: int) -> bool:
@@ -59,12 +58,7 @@ def _read_state(path: Path) -> dict | None:
 def test_fleet_runs_routes_survives_a_replica_and_stops_every_child(tmp_path, programs, warp_model):
     state_file = tmp_path / "fleet.json"
     port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="1", RESWORLD_DECODE_THREADS="1")
-    cmd = [sys.executable, "-m", "resworld_cli", "fleet", "--model-dir", str(warp_model.model_dir),
-           "--replicas", "2", "--port", str(port), "--state-file", str(state_file)]  # fmt: skip
-    # TERM if this test is killed: the fleet then stops its children as on any SIGTERM
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            preexec_fn=die_with_parent(signal.SIGTERM))
+    proc = fleet_process(warp_model.model_dir, state_file, port)
     try:
         state = _wait_for(lambda: _read_state(state_file), "state file", proc)
         router = state["router"]["url"]

@@ -20,8 +20,8 @@ import httpx
 import numpy as np
 import pytest
 
-from resworld_fleet.process import ROOT, die_with_parent, free_port
-from tests.service.conftest import drive, frame_json
+from resworld_fleet.process import ROOT, free_port
+from tests.service.conftest import drive, fleet_process, frame_json
 
 SESSIONS = [f"scale-{i}" for i in range(4)]
 PROBES = [f"probe-{i}" for i in range(64)]  # session ids only looked up: where the ring puts them
@@ -103,11 +103,7 @@ def _owner_in(streams: Streams, sid: str, phase: str) -> str:
 def test_scale_out_and_in_while_sessions_stream(tmp_path, programs, warp_model, client_factory):
     state_file = tmp_path / "fleet.json"
     port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), RESWORLD_INTRA_OP_THREADS="1", RESWORLD_DECODE_THREADS="1")
-    cmd = [sys.executable, "-m", "resworld_cli", "fleet", "--model-dir", str(warp_model.model_dir),
-           "--replicas", "2", "--port", str(port), "--state-file", str(state_file)]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            preexec_fn=die_with_parent(signal.SIGTERM))  # fmt: skip
+    proc = fleet_process(warp_model.model_dir, state_file, port)
     frames = [frame_json(f, warp_model.cameras) for f in drive(warp_model.cfg, [0.5 * i for i in range(CYCLE)], seed=5)]
     streams = None
     try:

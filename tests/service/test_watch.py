@@ -179,7 +179,7 @@ def test_watch_pushes_each_committed_frame_with_everything_the_page_draws(client
                 if not h["stand_in"]:
                     np.testing.assert_allclose(h["xy"], planning_xy(f.pose, used.pose), atol=1e-9)
         listed = client.get("/v1/sessions").json()["sessions"]
-        assert listed == [{"session_id": "car-w", "last_timestamp": 1.0, "history_length": 3, "watchers": 1}]
+        assert listed == [{"session_id": "car-w", "last_timestamp": 1.0, "history_length": 3, "watchers": 1, "held_here": True}]
         assert metric(client, "resworld_watchers") == 1.0
     # a replayed frame commits nothing and pushes nothing; the reset frame is pushed
     with client.websocket_connect("/v1/sessions/car-w/watch") as ws:
