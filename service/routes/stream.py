@@ -137,7 +137,11 @@ async def _watch(websocket: WebSocket, session_id: str, key: str | None) -> None
         return
 
     async def push() -> None:
-        await websocket.send_text(json.dumps({"type": "hello", "session_id": session_id, "model": service.model_ref.model_dump()}))
+        # known: the session exists (this replica's copy or the shared store's); a watcher of one that does
+        # not exist yet stays open and gets its first frame when a client sends it
+        known = await service.session_info(session_id) is not None
+        hello = {"type": "hello", "session_id": session_id, "known": known, "model": service.model_ref.model_dump()}
+        await websocket.send_text(json.dumps(hello))
         while True:
             frame = await watcher.next()
             await websocket.send_text(await frame.message(watcher.dropped))

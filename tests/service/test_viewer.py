@@ -72,8 +72,6 @@ class Console:
             (phase, text)
             for phase, text, url in self.errors
             if not (phase == "restart" and not text.startswith("page error") and any(n in text for n in RESTART_NOISE))
-            # the page's look-up of a session the server does not know yet (it then says "not found")
-            and not (" 404 " in text and urlsplit(url).path.startswith("/v1/sessions/"))
         ]
 
 

@@ -10,7 +10,6 @@ drawing, resets and a server restart.
 
 from __future__ import annotations
 
-from urllib.parse import urlsplit
 
 import pytest
 
@@ -46,9 +45,7 @@ class Console:
         return [
             text
             for text, url in self.errors
-            # the look-up of a session the server does not know (the page then says "not found")
-            if not (" 404 " in text and urlsplit(url).path.startswith("/v1/sessions/"))
-            and not (self.server_gone and not text.startswith("page error") and any(n in text for n in RESTART_NOISE))
+            if not (self.server_gone and not text.startswith("page error") and any(n in text for n in RESTART_NOISE))
         ]
 
 

@@ -161,7 +161,8 @@ def test_watch_pushes_each_committed_frame_with_everything_the_page_draws(client
     client = client_factory(warp_model.model_dir)
     frames = drive(warp_model.cfg, [0.0, 0.5, 1.0], seed=3)
     with client.websocket_connect("/v1/sessions/car-w/watch") as ws:
-        assert json.loads(ws.receive_text())["type"] == "hello"
+        hello = json.loads(ws.receive_text())
+        assert (hello["type"], hello["known"]) == ("hello", False)  # no such session yet: the watch waits for it
         assert client.get("/v1/sessions").json()["sessions"] == []
         for i, f in enumerate(frames):
             reply = client.post("/v1/plan", json={"frames": [frame_json(f, warp_model.cameras, "car-w")]}).json()["results"][0]
@@ -188,6 +189,8 @@ def test_watch_pushes_each_committed_frame_with_everything_the_page_draws(client
         client.post("/v1/plan", json={"frames": [frame_json(frames[0], warp_model.cameras, "car-w", reset=True)]})
         msg = _frames_message(ws)
         assert msg["timestamp"] == 0.0 and msg["history"]["reset_reason"] == "client_reset"
+    with client.websocket_connect("/v1/sessions/car-w/watch") as again:
+        assert json.loads(again.receive_text())["known"] is True
 
 
 def test_watch_limit_and_auth(client_factory, warp_model):

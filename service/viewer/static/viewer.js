@@ -61,7 +61,7 @@
     socket: null,
     socketState: "closed", // connecting | open | closed
     everOpen: false,
-    known: null, // GET /v1/sessions/{id}: true, false (404) or null (not asked / no answer)
+    known: null, // the watch hello's known: true, false (no such session yet) or null (no hello yet)
     fatal: null, // a refusal no retry can fix
     backoff: BACKOFF_MS.first,
     retry: null,
@@ -659,6 +659,7 @@
       if (msg.error) {
         refusal = msg.error;
       } else if (msg.type === "hello") {
+        state.known = msg.known; // each hello, a reconnect's too, says whether the session exists
         state.socketState = "open";
         state.everOpen = true;
         state.backoff = BACKOFF_MS.first;
@@ -687,18 +688,6 @@
   }
 
   // whether the service knows the session (a 404 is "not found"; the watch stays open for its first frame)
-  async function lookUpSession() {
-    let reply;
-    try {
-      reply = await fetch(`/v1/sessions/${encodeURIComponent(sessionId)}`, { headers: authHeaders(), cache: "no-store" });
-    } catch (err) {
-      return; // the server is away; the watch stream's status says so
-    }
-    if (reply.status === 404) state.known = false;
-    else if (reply.ok) state.known = true;
-    updateStatus();
-  }
-
   function sessionIdProblem(id) {
     if (id.length > SESSION_ID_MAX) return `session id too long (at most ${SESSION_ID_MAX} characters)`;
     if (!SESSION_ID_RE.test(id)) return "session id may hold only A-Z a-z 0-9 _ . : - and must not be all dots";
@@ -790,7 +779,6 @@
     state.fatal = problem;
   } else if (sessionId) {
     connect();
-    lookUpSession();
     fetchModel();
   }
   updateStatus();
