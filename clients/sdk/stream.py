@@ -26,7 +26,7 @@ import inspect
 import json
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -277,9 +277,25 @@ class SessionStream:
 
 
 class AsyncSessionStream:
-    """An asyncio websocket stream of one session; ``async with client.stream(id) as s``."""
+    """An asyncio websocket stream of one session; ``async with client.stream(id) as s``.
 
-    def __init__(self, ws_base: str, session_id: str, headers: dict[str, str], encoding: str, timeout_s: float | None, open_timeout_s: float = 10.0):
+    Reconnects as :class:`SessionStream` does: a lost connection or a 1011/1012/1013 close
+    opens the stream again (``reconnect``'s attempts and backoff, waited with ``sleep``)
+    and re-sends every unanswered frame, oldest first, so every frame gets one reply.
+    """
+
+    def __init__(
+        self,
+        ws_base: str,
+        session_id: str,
+        headers: dict[str, str],
+        encoding: str,
+        timeout_s: float | None,
+        open_timeout_s: float = 10.0,
+        reconnect: ReconnectPolicy | None = None,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self._url = ws_base + stream_path(session_id)
         self._headers = {**_ws_headers(headers), "X-Session-Id": session_id}  # the routing key behind a router
         self._open_timeout_s = open_timeout_s
@@ -287,13 +303,30 @@ class AsyncSessionStream:
         self.session_id = session_id
         self.encoding = check_encoding(encoding)
         self.timeout_s = timeout_s
-        self.pending = 0
+        self.reconnect = reconnect or ReconnectPolicy()
+        self._sleep = sleep
+        self._clock = clock
+        self._unanswered: deque[str | bytes] = deque()  # sent, reply not yet received: re-sent after a reconnect
+        self.reconnects = 0
 
-    async def open(self) -> "AsyncSessionStream":
+    @property
+    def pending(self) -> int:
+        """Frames sent whose replies have not been received."""
+        return len(self._unanswered)
+
+    @property
+    def replica_id(self) -> str | None:
+        """``X-Replica-Id`` of the replica the current connection reached."""
+        return None if self._ws is None else self._ws.response.headers.get("x-replica-id")
+
+    async def _connect(self) -> Any:
         from websockets.asyncio.client import connect
 
+        return await connect(self._url, additional_headers=self._headers, open_timeout=self._open_timeout_s, max_size=MAX_MESSAGE_BYTES)
+
+    async def open(self) -> "AsyncSessionStream":
         if self._ws is None:
-            self._ws = await connect(self._url, additional_headers=self._headers, open_timeout=self._open_timeout_s, max_size=MAX_MESSAGE_BYTES)
+            self._ws = await self._connect()
         return self
 
     async def __aenter__(self) -> "AsyncSessionStream":
@@ -306,7 +339,11 @@ class AsyncSessionStream:
         if self._ws is not None:
             ws, self._ws = self._ws, None
             await ws.close()
-        self.pending = 0
+        self._unanswered.clear()
+
+    def _check_open(self) -> None:
+        if self._ws is None:
+            raise ResWorldError("the stream is not open (use `async with` or `await stream.open()`)")
 
     async def submit(self, frame: FrameBase, all_modes: bool = False) -> None:
         await self.submit_encoded(encode_message(frame, self.encoding, all_modes))
@@ -314,30 +351,82 @@ class AsyncSessionStream:
     async def submit_encoded(self, message: str | bytes) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        if self._ws is None:
-            raise ResWorldError("the stream is not open (use `async with` or `await stream.open()`)")
+        self._check_open()
+        self._unanswered.append(message)
         try:
             await self._ws.send(message)
         except ConnectionClosed as closed:
-            try:
-                async with asyncio.timeout(0.1):
-                    last = await self._ws.recv()
-            except Exception:
-                raise closed from None
-            _raise_envelope(last, closed)
-        self.pending += 1
+            if not (is_retryable_close(closed) and self.reconnect.max_attempts > 0):
+                self._unanswered.pop()
+                # the service closes a refused stream (bad key or session id) after one error message
+                try:
+                    async with asyncio.timeout(0.1):
+                        last = await self._ws.recv()
+                except Exception:
+                    raise closed from None
+                _raise_envelope(last, closed)
+            await self._resume(closed)  # re-sends this message too
 
     async def receive(self) -> FrameResult:
-        if self._ws is None:
-            raise ResWorldError("the stream is not open (use `async with` or `await stream.open()`)")
-        async with asyncio.timeout(self.timeout_s):
-            message = await self._ws.recv()
-        self.pending = max(0, self.pending - 1)
+        """The reply to the oldest submitted frame (APIError if it was refused)."""
+        from websockets.exceptions import ConnectionClosed
+
+        self._check_open()
+        if not self._unanswered:
+            raise ResWorldError("no frame awaits a reply (submit one first)")
+        resumes = 0
+        while True:
+            try:
+                async with asyncio.timeout(self.timeout_s):
+                    message = await self._ws.recv()
+                break
+            except ConnectionClosed as closed:
+                # bounded here too: a replica that takes the stream and dies again every time
+                if not (is_retryable_close(closed) and resumes < self.reconnect.max_attempts):
+                    raise
+                resumes += 1
+                await self._resume(closed)
+        self._unanswered.popleft()
         return decode_reply(message)
 
     async def send(self, frame: FrameBase, all_modes: bool = False) -> FrameResult:
         await self.submit(frame, all_modes)
         return await self.receive()
+
+    async def _resume(self, lost: Exception) -> None:
+        """:meth:`SessionStream._resume` on the event loop: open again, re-send the unanswered frames."""
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake
+
+        policy = self.reconnect
+        start = self._clock()
+        error: Exception = lost
+        for attempt in range(policy.max_attempts):
+            wait = policy.wait_s(attempt)
+            if self._clock() - start + wait > policy.max_total_s:
+                break
+            if wait > 0:
+                await self._sleep(wait)
+            try:
+                ws = await self._connect()
+            except (OSError, TimeoutError, InvalidHandshake) as exc:  # no replica reachable yet, or the router's 502/503
+                error = exc
+                continue
+            try:
+                await self._ws.close()  # the old connection's resources; the connection itself is gone
+            except Exception:
+                pass
+            self._ws = ws
+            self.reconnects += 1
+            try:
+                for message in self._unanswered:
+                    await ws.send(message)
+            except ConnectionClosed as closed:
+                if not is_retryable_close(closed):
+                    raise
+                error = closed
+                continue
+            return
+        raise ResWorldError(f"stream of session {self.session_id!r} lost and not reopened: {type(error).__name__}: {error}") from error
 
 
 __all__ = [

@@ -74,3 +74,45 @@ def test_sdk_stream_survives_the_death_of_its_replica(fleet, warp_model, warp_re
     taken_over = [i for i, r in enumerate(results) if r.replay or r.history.source == "store"]
     assert taken_over and taken_over[0] >= 5, [(r.replay, r.history.source) for r in results]
     assert all(r.history.source == "memory" and not r.replay for r in results[taken_over[-1] + 1 :])
+
+
+def test_async_sdk_stream_survives_the_death_of_its_replica(fleet, warp_model, warp_references):
+    """The asyncio stream reconnects the same way: one reply per frame, in order, every plan exact."""
+    import asyncio
+
+    from clients.sdk import AsyncSessionStream
+
+    ref = warp_references["12hz"]
+    frames = [StreamFrame.model_validate_json(json.dumps(frame_json(f, warp_model.cameras))) for f in ref.frames]
+    waits: list[float] = []
+
+    async def record_wait(seconds: float) -> None:  # the reconnect's backoff, recorded instead of slept
+        waits.append(seconds)
+
+    async def stream_all() -> tuple[list, AsyncSessionStream]:
+        stream = AsyncSessionStream(websocket_url(fleet.router.url), "chaos-async", {}, "json", timeout_s=120.0,
+                                    reconnect=ReconnectPolicy(max_attempts=4), sleep=record_wait)  # fmt: skip
+        results = []
+        async with stream:
+            owner = replica_by_id(fleet, stream.replica_id)
+            (survivor,) = [r for r in fleet.replicas if r is not owner]
+            for frame in frames[:5]:
+                results.append(await stream.send(frame, all_modes=True))
+            await stream.submit(frames[5], all_modes=True)
+            await stream.submit(frames[6], all_modes=True)
+            deadline = time.monotonic() + 60
+            while await asyncio.to_thread(frames_in_store, survivor.server.url, "chaos-async") < 6:
+                assert time.monotonic() < deadline, "frame 5 never reached the store"
+                await asyncio.sleep(0.01)
+            os.kill(owner.server.pid, signal.SIGKILL)
+            results += [await stream.receive(), await stream.receive()]
+            for frame in frames[7:]:
+                results.append(await stream.send(frame, all_modes=True))
+            assert stream.reconnects == 1 and stream.replica_id == survivor.id and stream.pending == 0
+        return results, stream
+
+    results, _ = asyncio.run(stream_all())
+    assert [r.timestamp for r in results] == [f.timestamp for f in ref.frames]
+    for i in ref.compare:
+        assert_matches_offline(results[i].model_dump(mode="json"), ref, i)
+    assert [r.history.reset for r in results] == [True] + [False] * (len(results) - 1)
