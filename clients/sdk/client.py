@@ -49,6 +49,11 @@ from .wire import (
 DEFAULT_URL = "http://127.0.0.1:8000"
 REQUEST_ID_HEADER = "X-Request-ID"
 SESSION_HEADER = "X-Session-Id"  # the routing key of a consistent-hash router in front of replicas
+# Sent once more when the connection closes before any response (httpx.RemoteProtocolError): a kept-alive
+# connection that the server, or a router reloading gracefully, closed just as the request went out. Safe for
+# these: GET reads, and a re-sent plan frame is answered as a replay of the first. Not DELETE (a repeat of one
+# that ran would answer 404).
+RESENT_ON_CLOSE = frozenset({"GET", "POST"})
 
 
 class _Base:
@@ -155,8 +160,15 @@ class ResWorldClient(_Base):
         """One request with the retry policy; an error status not in ``ok`` raises APIError."""
         waited = 0.0
         attempt = 0
+        resent = False
         while True:
-            response = self._http.request(method, path, **kwargs)
+            try:
+                response = self._http.request(method, path, **kwargs)
+            except httpx.RemoteProtocolError:
+                if resent or method not in RESENT_ON_CLOSE:
+                    raise
+                resent = True
+                continue
             if response.status_code < 400 or response.status_code in ok:
                 return response
             wait = self._wait(self.retry, response, attempt, waited)
@@ -264,8 +276,15 @@ class AsyncResWorldClient(_Base):
     async def request(self, method: str, path: str, *, ok: tuple[int, ...] = (), **kwargs: Any) -> httpx.Response:
         waited = 0.0
         attempt = 0
+        resent = False
         while True:
-            response = await self._http.request(method, path, **kwargs)
+            try:
+                response = await self._http.request(method, path, **kwargs)
+            except httpx.RemoteProtocolError:
+                if resent or method not in RESENT_ON_CLOSE:
+                    raise
+                resent = True
+                continue
             if response.status_code < 400 or response.status_code in ok:
                 return response
             wait = self._wait(self.retry, response, attempt, waited)

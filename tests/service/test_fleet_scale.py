@@ -20,6 +20,7 @@ import httpx
 import numpy as np
 import pytest
 
+from clients import ResWorldClient
 from resworld_fleet.process import ROOT, free_port
 from tests.service.conftest import drive, fleet_process, frame_json
 
@@ -62,13 +63,16 @@ class Streams:
         return dict(f, timestamp=f["timestamp"] + 0.5 * CYCLE * (k // CYCLE))
 
     def _run(self, sid: str) -> None:
-        with httpx.Client(base_url=self.router, timeout=60) as client:
+        # the SDK's client: it sends a request once more when a kept-alive connection closes as the request goes
+        # out (a graceful reload closes idle connections; clients.sdk.client.RESENT_ON_CLOSE), and nothing else
+        with ResWorldClient(self.router, timeout_s=60) as client:
             k = 0
             while not self.stop.is_set():
                 frame = dict(self.frame(k), session_id=sid)
                 phase = self.phase
                 try:
-                    r = client.post("/v1/plan", json={"frames": [frame]}, headers={"X-Session-Id": sid})
+                    r = client.request("POST", "/v1/plan", json={"frames": [frame]}, headers={"X-Session-Id": sid},
+                                       ok=tuple(range(400, 600)))  # every status to the test: a 503 is not retried here
                 except httpx.HTTPError as exc:  # a refused or cut connection: exactly what scaling must not cause
                     self.failures.append(f"{sid} frame {k} ({phase}): {exc!r}")
                     return
