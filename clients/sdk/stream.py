@@ -26,7 +26,7 @@ import inspect
 import json
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,6 +59,15 @@ class ReconnectPolicy:
 
     def wait_s(self, attempt: int) -> float:
         return 0.0 if attempt == 0 else min(self.backoff_s * 2 ** (attempt - 1), self.max_wait_s)
+
+    def waits(self, clock: Callable[[], float]) -> Iterator[float]:
+        """The wait before each attempt, from now, while attempts and ``max_total_s`` last."""
+        start = clock()
+        for attempt in range(self.max_attempts):
+            wait = self.wait_s(attempt)
+            if clock() - start + wait > self.max_total_s:
+                return
+            yield wait
 
 
 NO_RECONNECT = ReconnectPolicy(max_attempts=0)
@@ -244,13 +253,8 @@ class SessionStream:
         """
         from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-        policy = self.reconnect
-        start = self._clock()
         error: Exception = lost
-        for attempt in range(policy.max_attempts):
-            wait = policy.wait_s(attempt)
-            if self._clock() - start + wait > policy.max_total_s:
-                break
+        for wait in self.reconnect.waits(self._clock):
             if wait > 0:
                 self._sleep(wait)
             try:
@@ -397,13 +401,8 @@ class AsyncSessionStream:
         """:meth:`SessionStream._resume` on the event loop: open again, re-send the unanswered frames."""
         from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-        policy = self.reconnect
-        start = self._clock()
         error: Exception = lost
-        for attempt in range(policy.max_attempts):
-            wait = policy.wait_s(attempt)
-            if self._clock() - start + wait > policy.max_total_s:
-                break
+        for wait in self.reconnect.waits(self._clock):
             if wait > 0:
                 await self._sleep(wait)
             try:

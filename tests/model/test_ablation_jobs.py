@@ -5,12 +5,12 @@ without CUDA is refused. A dry run of the GPU command on the CPU (about a minute
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
 
 import pytest
-import torch
 
 from model.config import get_config
 from resworld_data.world import RenderConfig, write_dataset
@@ -80,11 +80,11 @@ def test_parallel_runs_keep_a_json_each_and_give_the_sequential_table(data, tmp_
     assert "Failed, not in the table: full/s0 (exit 1)." in (tmp_path / "results-broken" / "ablation.md").read_text()
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: nothing to refuse")
 @pytest.mark.parametrize("command", ["ablation", "train"])
 def test_cuda_without_cuda_is_refused(data, tmp_path, command):
+    hidden = dict(os.environ, CUDA_VISIBLE_DEVICES="")  # no GPU visible, on a machine with one too
     done = subprocess.run([sys.executable, "-m", "resworld_cli", command, "--data", str(data), "--out", str(tmp_path / "run"),
                            "--device", "cuda", "--jobs" if command == "ablation" else "--steps", "2"],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=60, env=hidden)
     assert done.returncode == 2 and "CUDA" in done.stderr and "torch.cuda.is_available() is false" in done.stderr
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())  # nothing trained
