@@ -22,8 +22,9 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+from model.checkpoint import CheckpointError
 from model.config import CONFIGS, LossConfig, ResWorldConfig, get_config
-from model.train import DeviceUnavailableError, ResumeMismatchError, TrainConfig, Trainer, device_name, device_planner, resolve_device
+from model.train import DeviceUnavailableError, InitMismatchError, ResumeMismatchError, TrainConfig, Trainer, device_name, device_planner, resolve_device
 
 VARIANTS = {  # the paper's Table 3 ablation
     "full": {"flags__use_tr_world": True, "flags__use_fgtr": True},
@@ -80,6 +81,9 @@ def add_device_argument(parser: argparse.ArgumentParser) -> None:
                         help="where the model, optimiser state and batches live (default cpu); data loading stays on the CPU")
 
 
+RECIPE_TEXT_HELP = {"init": "warm start: begin from this checkpoint's weights (same model config) instead of a fresh initialisation"}
+
+
 def add_recipe_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
     """``--steps``, ``--lr``, ... : one flag per ``TrainConfig`` field (default: the field's)."""
     for f in fields(TrainConfig):
@@ -89,6 +93,8 @@ def add_recipe_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] 
         if isinstance(f.default, bool):  # --depth-loss / --no-depth-loss (type=bool would read "False" as true)
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, dest=dest,
                                 help=f"(default {'on' if f.default else 'off'})")
+        elif isinstance(f.default, str):
+            parser.add_argument(flag, default=None, dest=dest, metavar=f.name.upper(), help=RECIPE_TEXT_HELP.get(f.name))
         else:
             parser.add_argument(flag, type=type(f.default), default=None, dest=dest, metavar=f.name.upper(),
                                 help=f"(default {f.default:g})")
@@ -137,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         trainer = Trainer(cfg, tc, train, args.out, val_samples=val, fresh=args.fresh, log=lambda line: print(line, flush=True),
                           device=device)
-    except ResumeMismatchError as exc:
+    except (ResumeMismatchError, InitMismatchError, CheckpointError) as exc:
         print(f"resworld train: {exc}", file=sys.stderr)
         return 2
     trainer.run(progress=not args.no_progress)

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.checkpoint import save_checkpoint
+from model.checkpoint import read_checkpoint, save_checkpoint, state_dict_sha256
 from model.config import ResWorldConfig
 from model.loss import resworld_loss
 from model.network import ResWorld
@@ -65,6 +65,10 @@ class TrainConfig:
         eval_samples: validation samples per evaluation, evenly spaced over the
             split (0: all of them).
         threads: torch intra-op threads (0: torch's default).
+        init: a checkpoint of ours (safetensors) whose weights start the run instead of
+            a fresh initialisation (a warm start: fine-tuning on another world); its
+            model config must equal the run's, loss weights apart. The run's identity
+            holds the weights' hash, not the path, so moving the file keeps a run resumable.
         channels_last: keep the convolution weights (and so their activations) in
             channels-last memory layout, in which oneDNN's CPU kernels run a training
             step faster (docs/training.md). The same arithmetic up to float rounding, but
@@ -91,12 +95,13 @@ class TrainConfig:
     eval_samples: int = 128
     threads: int = 0
     channels_last: bool = True
+    init: str = ""
 
 
 # settings that change how a run is watched, not what it computes: a run may resume with others
 OPERATIONAL_FIELDS = ("checkpoint_every", "log_every", "eval_every", "eval_samples", "threads")
 # recipe fields added after runs were stored, with the value those runs used
-STORED_BEFORE = {"channels_last": False}
+STORED_BEFORE = {"channels_last": False, "init": ""}
 # every file a run writes into its directory (``fresh`` removes exactly these)
 RUN_FILES = (
     "last.pt", "last.pt.tmp", "model.safetensors", "ema.safetensors", "log.jsonl", "log.csv",
@@ -106,6 +111,23 @@ RUN_FILES = (
 
 class ResumeMismatchError(ValueError):
     """The run directory holds a run whose configuration differs from the requested one."""
+
+
+class InitMismatchError(ValueError):
+    """The warm-start checkpoint describes another model than the run trains."""
+
+
+def warm_start_weights(cfg: ResWorldConfig, path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
+    """The state_dict of checkpoint ``path`` and its hash, refused unless its model config is ``cfg``'s.
+
+    Loss weights may differ (they shape the objective, not the network).
+    """
+    stored, tensors, _ = read_checkpoint(path)
+    diffs = identity_differences({**stored.to_dict(), "loss": None}, {**cfg.to_dict(), "loss": None})
+    if diffs:
+        raise InitMismatchError(f"{path} holds another model than this run trains ({'; '.join(diffs)}); "
+                                "give the flags it was trained with (resworld info --checkpoint shows its config)")
+    return tensors, state_dict_sha256(tensors)
 
 
 class DeviceUnavailableError(ValueError):
@@ -429,6 +451,10 @@ class Trainer:
         random.seed(tc.seed)
         self.identity = run_identity(cfg, tc, len(samples))
         self.model = ResWorld(cfg).train()
+        if tc.init:
+            weights, digest = warm_start_weights(cfg, tc.init)
+            self.model.load_state_dict(weights, strict=True)
+            self.identity["train_config"]["init"] = f"sha256:{digest}"
         if tc.channels_last:
             self.model.to(memory_format=torch.channels_last)
         self.model.to(self.device)  # initialised on the CPU: the same weights on every device

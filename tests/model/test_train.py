@@ -207,3 +207,52 @@ def test_future_supervision_adds_a_bev_loss(tmp_path):
     trainer.run(progress=False)
     assert all(r["future"] > 0 for r in trainer.state.history) and len(trainer.state.history) == 3
     assert all(np.isfinite(r["total"]) for r in trainer.state.history)
+
+
+def test_a_warm_start_begins_from_the_checkpoint_and_refuses_another_model(tmp_path):
+    """``TrainConfig.init``: the run's first step starts from the given weights (its first loss is
+    the checkpoint's, not a fresh network's), a checkpoint of another model is refused by name,
+    and the run resumes after the file moves (the identity holds the weights' hash)."""
+    from model.checkpoint import save_checkpoint
+    from model.network import ResWorld
+    from model.train import InitMismatchError
+
+    cfg = small_cfg()
+    samples = small_samples(2)
+    base = TrainConfig(steps=4, batch_size=2, warmup_steps=0, ema_ramp=1.0, checkpoint_every=2, seed=3)
+    first = Trainer(cfg, base, samples, tmp_path / "first")
+    first.run(progress=False)
+    start = tmp_path / "start.safetensors"
+    (tmp_path / "first" / "model.safetensors").replace(start)
+
+    tc = replace(base, init=str(start), seed=5)
+    warm = Trainer(cfg, tc, samples, tmp_path / "warm")
+    _, loaded = load_checkpoint(start)
+    for key, value in loaded.state_dict().items():
+        assert torch.equal(warm.model.state_dict()[key], value), key
+    fresh = Trainer(cfg, replace(base, seed=5), samples, tmp_path / "fresh")
+    assert not all(torch.equal(fresh.model.state_dict()[k], v) for k, v in loaded.state_dict().items())
+    warm.run(progress=False, stop_at=2)
+    moved = tmp_path / "moved.safetensors"
+    start.replace(moved)
+    resumed = Trainer(cfg, replace(tc, init=str(moved)), samples, tmp_path / "warm")
+    assert resumed.resumed_from == 2
+    other = save_checkpoint(ResWorld(cfg.replace(flags__ego_status=not cfg.flags.ego_status)), tmp_path / "other.safetensors")
+    with pytest.raises(InitMismatchError, match="flags.ego_status"):
+        Trainer(cfg, replace(base, init=str(other)), samples, tmp_path / "other")
+
+
+def test_train_command_refuses_a_missing_warm_start_checkpoint(tmp_path, capsys):
+    from model import cli_train
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    cli_train.add_arguments(parser)
+    data = tmp_path / "data"
+    from resworld_data.world import RenderConfig, write_dataset
+
+    write_dataset(data, 1, 0, frames_per_scene=4, render=RenderConfig(height=32, width=64))
+    args = parser.parse_args(["--data", str(data), "--out", str(tmp_path / "run"), "--init", str(tmp_path / "absent.safetensors"),
+                              "--no-eval", "--steps", "1"])
+    assert cli_train.run(args) == 2
+    assert "absent.safetensors does not exist" in capsys.readouterr().err
