@@ -63,16 +63,26 @@ MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 LOG_NAME = "resworld.record"
 LIBRARY = "resworld record"
 
-# the viewer's colours (service/viewer/static/viewer.js), RGBA 0..1
+# the viewer's colours (service/viewer/static/viewer.js), RGBA 0..1; the scene's (a drive
+# episode's: resworld_drive.recording) after the plan's
 COLORS = {
     "final": (1.0, 90 / 255, 54 / 255, 1.0),
     "prior": (54 / 255, 194 / 255, 1.0, 1.0),
     "mode": (138 / 255, 148 / 255, 160 / 255, 0.55),
     "history": (1.0, 210 / 255, 63 / 255, 1.0),
     "cached": (1.0, 210 / 255, 63 / 255, 0.35),
+    "lane": (1.0, 1.0, 1.0, 0.35),
+    "lane_centre": (1.0, 1.0, 1.0, 0.15),
+    "route": (0.0, 114 / 255, 178 / 255, 0.45),
+    "reference": (240 / 255, 228 / 255, 66 / 255, 1.0),
+    "driven": (200 / 255, 200 / 255, 200 / 255, 1.0),
+    "vehicle": (213 / 255, 94 / 255, 0.0, 0.8),
+    "pedestrian": (204 / 255, 121 / 255, 167 / 255, 0.9),
+    "static": (110 / 255, 110 / 255, 110 / 255, 0.8),
 }
-LINE_WIDTH_M = {"final": 0.3, "prior": 0.15, "mode": 0.1, "history": 0.15}
-DOT_M = {"final": 0.5, "history": 0.6, "cached": 0.35}
+LINE_WIDTH_M = {"final": 0.3, "prior": 0.15, "mode": 0.1, "history": 0.15, "lane": 0.12, "lane_centre": 0.06,
+                "route": 1.5, "reference": 0.2, "driven": 0.15}
+DOT_M = {"final": 0.5, "history": 0.6, "cached": 0.35, "reference": 0.45}
 
 # ego (x forward, y left) -> planning (x right, y forward): a -90 degree turn about z (docs/conventions.md)
 EGO_TO_PLANNING_Q = (0.0, 0.0, -math.sqrt(0.5), math.sqrt(0.5))
@@ -201,49 +211,53 @@ def _rot(yaw: float) -> np.ndarray:
 # --------------------------------------------------------------------------- message builders
 
 
-def _stamp(ns: int) -> fg.Timestamp:
+def to_stamp(ns: int) -> fg.Timestamp:
     return fg.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
 
 
-def _color(kind: str) -> fg.Color:
+def color(kind: str) -> fg.Color:
     r, g, b, a = COLORS[kind]
     return fg.Color(r=r, g=g, b=b, a=a)
 
 
-def _points(xys: Sequence[Sequence[float]]) -> list[fg.Point3]:
+def points(xys: Sequence[Sequence[float]]) -> list[fg.Point3]:
     return [fg.Point3(x=float(x), y=float(y), z=0.0) for x, y in xys]
 
 
-def _meta(**pairs: str) -> list[fg.KeyValuePair]:
+def metadata(**pairs: str) -> list[fg.KeyValuePair]:
     return [fg.KeyValuePair(key=k, value=v) for k, v in pairs.items()]
 
 
-def _line(xys: Sequence[Sequence[float]], kind: str) -> fg.LinePrimitive:
+def line(xys: Sequence[Sequence[float]], kind: str) -> fg.LinePrimitive:
     return fg.LinePrimitive(
-        type=fg.LinePrimitiveLineType.LineStrip, pose=_identity(), thickness=LINE_WIDTH_M[kind],
-        points=_points(xys), color=_color(kind),
+        type=fg.LinePrimitiveLineType.LineStrip, pose=identity_pose(), thickness=LINE_WIDTH_M[kind],
+        points=points(xys), color=color(kind),
     )
 
 
-def _dots(xys: Sequence[Sequence[float]], kind: str) -> list[fg.SpherePrimitive]:
+def dots(xys: Sequence[Sequence[float]], kind: str) -> list[fg.SpherePrimitive]:
     d = DOT_M[kind]
     return [
         fg.SpherePrimitive(pose=fg.Pose(position=fg.Vector3(x=float(x), y=float(y), z=0.0), orientation=fg.Quaternion(w=1.0)),
-                           size=fg.Vector3(x=d, y=d, z=d), color=_color(kind))
+                           size=fg.Vector3(x=d, y=d, z=d), color=color(kind))
         for x, y in xys
     ]
 
 
-def _identity() -> fg.Pose:
+def identity_pose() -> fg.Pose:
     return fg.Pose(position=fg.Vector3(), orientation=fg.Quaternion(w=1.0))
 
 
-def image_message(thumb: dict[str, Any], stamp: fg.Timestamp) -> fg.CompressedImage:
-    """One camera thumbnail as sent (``jpeg`` today; ``png`` the same way), format from its magic bytes."""
-    key = "jpeg" if "jpeg" in thumb else "png"
-    data = base64.b64decode(thumb[key])
+def compressed_image(camera: str, data: bytes, at: fg.Timestamp) -> fg.CompressedImage:
+    """One camera's JPEG or PNG bytes as they are, the format from their magic bytes."""
     fmt = "png" if data.startswith(b"\x89PNG") else "jpeg"
-    return fg.CompressedImage(timestamp=stamp, frame_id=f"camera/{thumb['camera']}", data=data, format=fmt)
+    return fg.CompressedImage(timestamp=at, frame_id=f"camera/{camera}", data=data, format=fmt)
+
+
+def image_message(thumb: dict[str, Any], at: fg.Timestamp) -> fg.CompressedImage:
+    """One camera thumbnail as sent (``jpeg`` today; ``png`` the same way)."""
+    key = "jpeg" if "jpeg" in thumb else "png"
+    return compressed_image(thumb["camera"], base64.b64decode(thumb[key]), at)
 
 
 def tf_message(pose: Pose2D, stamp: fg.Timestamp) -> fg.FrameTransforms:
@@ -259,33 +273,45 @@ def tf_message(pose: Pose2D, stamp: fg.Timestamp) -> fg.FrameTransforms:
     ])
 
 
-def plan_message(msg: dict[str, Any], result: FrameResult, stamp: fg.Timestamp) -> fg.SceneUpdate:
-    """The trajectories and ego positions as entities in the planning frame, the API's numbers as they are.
+def scene_entity(eid: str, kind: str, name: str, at: fg.Timestamp, frame_id: str = PLANNING,
+                 meta: dict[str, str] | None = None, **prims: Any) -> fg.SceneEntity:
+    """One entity of a ``SceneUpdate``: its id, ``kind`` and ``name`` (and ``meta``) as metadata, its primitives."""
+    pairs = metadata(name=name, kind=kind, **(meta or {}))
+    return fg.SceneEntity(timestamp=at, frame_id=frame_id, id=eid, metadata=pairs, **prims)
 
-    Entity ids: ``final``, ``prior`` (the commanded mode), ``mode/<name>`` (the other
-    modes' final trajectories), ``history`` (the chosen history frames, oldest first,
-    ending at the ego), ``cached`` (every frame the session keeps).
-    """
 
-    def entity(eid: str, kind: str, name: str, **prims: Any) -> fg.SceneEntity:
-        meta = _meta(name=name, kind=kind, command=result.command)
-        return fg.SceneEntity(timestamp=stamp, frame_id=PLANNING, id=eid, metadata=meta, **prims)
-
+def trajectory_entities(result: FrameResult, at: fg.Timestamp) -> list[fg.SceneEntity]:
+    """A reply's trajectories in the planning frame: ``final``, ``prior`` (the commanded mode) and
+    ``mode/<name>`` (the other modes' final trajectories, when the reply has them)."""
     final, prior, command = result.final_waypoints, result.prior_waypoints, result.command
+    meta = {"command": command}
     entities = [
-        entity("final", "final", f"final trajectory ({command})", lines=[_line(final, "final")], spheres=_dots(final, "final")),
-        entity("prior", "prior", f"prior trajectory ({command})", lines=[_line(prior, "prior")]),
+        scene_entity("final", "final", f"final trajectory ({command})", at, meta=meta,
+                     lines=[line(final, "final")], spheres=dots(final, "final")),
+        scene_entity("prior", "prior", f"prior trajectory ({command})", at, meta=meta, lines=[line(prior, "prior")]),
     ]
     for name, mode in (result.modes or {}).items():
         if name != command:
-            lines = [_line(mode.final_waypoints, "mode")]
-            entities.append(entity(f"mode/{name}", "mode", f"final trajectory ({name}, not commanded)", lines=lines))
+            entities.append(scene_entity(f"mode/{name}", "mode", f"final trajectory ({name}, not commanded)", at, meta=meta,
+                                         lines=[line(mode.final_waypoints, "mode")]))
+    return entities
+
+
+def plan_message(msg: dict[str, Any], result: FrameResult, stamp: fg.Timestamp) -> fg.SceneUpdate:
+    """The trajectories and ego positions as entities in the planning frame, the API's numbers as they are.
+
+    Entity ids: those of :func:`trajectory_entities`, ``history`` (the chosen history
+    frames, oldest first, ending at the ego), ``cached`` (every frame the session keeps).
+    """
+    meta = {"command": result.command}
+    entities = trajectory_entities(result, stamp)
     used = sorted((h for h in msg.get("ego_history", []) if not h["stand_in"]), key=lambda h: -h["slot"])
     history = [h["xy"] for h in used]
-    entities.append(entity("history", "history", "history frames the model used",
-                           lines=[_line(history, "history")], spheres=_dots(history, "history")))
+    entities.append(scene_entity("history", "history", "history frames the model used", stamp, meta=meta,
+                                 lines=[line(history, "history")], spheres=dots(history, "history")))
     cached = [c["xy"] for c in msg.get("cached_ego", [])]
-    entities.append(entity("cached", "cached", "frames the session keeps", spheres=_dots(cached, "cached")))
+    entities.append(scene_entity("cached", "cached", "frames the session keeps", stamp, meta=meta,
+                                 spheres=dots(cached, "cached")))
     return fg.SceneUpdate(entities=entities)
 
 
@@ -369,19 +395,20 @@ class Recording:
     def open_channels(self, cameras: Sequence[str]) -> None:
         """Every topic up front, so a recording without frames still lists them."""
         for name in cameras:
-            self._foxglove(CAMERA_TOPIC.format(name), fg.CompressedImage)
-        self._foxglove("/tf", fg.FrameTransforms)
-        self._foxglove("/plan", fg.SceneUpdate)
-        self._foxglove("/bev", fg.Grid)
-        self._json("/timing")
-        self._foxglove("/events", fg.Log)
+            self.foxglove_channel(CAMERA_TOPIC.format(name), fg.CompressedImage)
+        self.foxglove_channel("/tf", fg.FrameTransforms)
+        self.foxglove_channel("/plan", fg.SceneUpdate)
+        self.foxglove_channel("/bev", fg.Grid)
+        self.json_channel("/timing", FrameInfo, "resworld.FrameInfo")
+        self.foxglove_channel("/events", fg.Log)
 
     def _schema(self, name: str, encoding: str, data: bytes) -> int:
         if name not in self._schemas:
             self._schemas[name] = self.writer.register_schema(name=name, encoding=encoding, data=data)
         return self._schemas[name]
 
-    def _foxglove(self, topic: str, kind: Any) -> int:
+    def foxglove_channel(self, topic: str, kind: Any) -> int:
+        """The channel of ``topic`` with the foxglove-sdk schema of ``kind`` (registered on first use)."""
         if topic not in self.channels:
             schema = kind.get_schema()
             sid = self._schema(schema.name, schema.encoding, schema.data)
@@ -390,29 +417,31 @@ class Recording:
             self.counts[topic] = 0
         return self.channels[topic]
 
-    def _json(self, topic: str) -> int:
+    def json_channel(self, topic: str, model: type[BaseModel], name: str) -> int:
+        """The JSON channel of ``topic`` whose schema is ``model``'s JSON Schema, called ``name``."""
         if topic not in self.channels:
-            schema = inline_refs(FrameInfo.model_json_schema())
-            sid = self._schema("resworld.FrameInfo", "jsonschema", json.dumps(schema).encode())
+            schema = inline_refs(model.model_json_schema())
+            sid = self._schema(name, "jsonschema", json.dumps(schema).encode())
             self.channels[topic] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-            self.schema_of[topic] = "resworld.FrameInfo"
+            self.schema_of[topic] = name
             self.counts[topic] = 0
         return self.channels[topic]
 
-    def _write(self, topic: str, data: bytes, log_ns: int, receive_ns: int) -> None:
+    def write(self, topic: str, data: bytes, log_ns: int, receive_ns: int) -> None:
+        """One message on an open channel; ``receive_ns`` is its publish time."""
         self.writer.add_message(self.channels[topic], log_time=log_ns, data=data, publish_time=receive_ns, sequence=self.counts[topic])
         self.counts[topic] += 1
 
     def log_event(self, level: Any, text: str, log_ns: int, receive_ns: int) -> None:
-        self._foxglove("/events", fg.Log)
-        message = fg.Log(timestamp=_stamp(log_ns), level=level, message=text, name=LOG_NAME)
-        self._write("/events", message.encode(), log_ns, receive_ns)
+        self.foxglove_channel("/events", fg.Log)
+        message = fg.Log(timestamp=to_stamp(log_ns), level=level, message=text, name=LOG_NAME)
+        self.write("/events", message.encode(), log_ns, receive_ns)
 
     def write_frame(self, msg: dict[str, Any], receive_ns: int) -> None:
         """One ``{"type": "frame", ...}`` watch message on every channel."""
         result = FrameResult.model_validate({k: msg[k] for k in FrameResult.model_fields if k in msg})
         log_ns = self.clock.log_time(result.timestamp)
-        stamp = _stamp(log_ns)
+        stamp = to_stamp(log_ns)
         history, at = result.history, f"t = {result.timestamp:.3f} s"
         if history.reset:
             self.log_event(fg.LogLevel.Info, f"history reset ({history.reset_reason or 'reset'}) at {at}", log_ns, receive_ns)
@@ -428,17 +457,17 @@ class Recording:
             self.log_event(fg.LogLevel.Warning, broken, log_ns, receive_ns)
         for thumb in msg.get("thumbnails", []):
             topic = CAMERA_TOPIC.format(thumb["camera"])
-            self._foxglove(topic, fg.CompressedImage)
-            self._write(topic, image_message(thumb, stamp).encode(), log_ns, receive_ns)
-        self._write("/tf", tf_message(pose, stamp).encode(), log_ns, receive_ns)
-        self._write("/plan", plan_message(msg, result, stamp).encode(), log_ns, receive_ns)
+            self.foxglove_channel(topic, fg.CompressedImage)
+            self.write(topic, image_message(thumb, stamp).encode(), log_ns, receive_ns)
+        self.write("/tf", tf_message(pose, stamp).encode(), log_ns, receive_ns)
+        self.write("/plan", plan_message(msg, result, stamp).encode(), log_ns, receive_ns)
         if msg.get("heatmap") is not None:
-            self._write("/bev", bev_message(msg["heatmap"], stamp).encode(), log_ns, receive_ns)
+            self.write("/bev", bev_message(msg["heatmap"], stamp).encode(), log_ns, receive_ns)
         info = FrameInfo(
             session_id=result.session_id, timestamp=result.timestamp, log_time_ns=log_ns, command=result.command,
             replay=result.replay, dropped_frames=dropped, pose_source=how, timing=result.timing, history=history, model=result.model,
         )
-        self._write("/timing", info.model_dump_json().encode(), log_ns, receive_ns)
+        self.write("/timing", info.model_dump_json().encode(), log_ns, receive_ns)
         self.frames += 1
 
     def finish(self, metadata: dict[str, str]) -> None:

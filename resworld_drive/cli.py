@@ -2,6 +2,7 @@
 
     resworld drive --model-dir weights/tiny-export --scenes 4 --seed 1 --json drive.json --markdown drive.md
     resworld drive --url http://127.0.0.1:8000 --scenes 4 --seed 1 --methods model,prior --json drive.json
+    resworld drive --model-dir weights/tiny-export --scenes 1 --seed 1 --json drive.json --watch 8765 --record runs/
 
 Episode ``i`` of a run is the synthetic scene seeded ``(seed, i)`` (the training data is
 seed 0: ``docs/training.md``), its route cut from the logged ego's drive. Every method
@@ -14,6 +15,10 @@ with NAVSIM's PDM score. ``docs/driving.md`` gives the definitions and what diff
 The same seed gives the same JSON numbers (latency and budget misses aside), with any
 ``--workers``, served or in process: episodes run in threads but are reported in
 order, and the in-process service plans one frame per batch.
+
+``--watch [HOST:]PORT`` shows each episode live in the viewer page with the scene
+around it (``watch.py``; one URL printed per episode as it starts); ``--record DIR``
+writes each episode and method to MCAP (``recording.py``). Neither changes a score.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +48,22 @@ from .planners import (
     PlannerFactory,
     ServiceConnection,
     ServiceTarget,
+    in_process_settings,
     parse_methods,
+    session_id_for,
 )
+from .recording import EpisodeRecording, RecordingConnection, ReplyLog, record_target
 from .report import EpisodeRecord, episode_rows, markdown_table, plot_episode, plot_summary, summary_rows, write_csv
+from .watch import (
+    DriveTaps,
+    SceneEntry,
+    SceneHub,
+    WatchAddress,
+    WatchServer,
+    add_scene_routes,
+    scene_app,
+    viewer_url,
+)
 from .world import MODES, EpisodeSpec, EpisodeWorld
 
 # Baselines read no pixels: their cameras are rendered at a token size (the episode
@@ -117,17 +135,25 @@ class DriveConfig:
 
 
 def drive_episode(index: int, spec: EpisodeSpec, config: DriveConfig, factory: PlannerFactory,
-                  render: RenderConfig, clock: Callable[[], float] = time.perf_counter
-                  ) -> tuple[list[EpisodeRecord], dict[str, bool]]:
+                  render: RenderConfig, clock: Callable[[], float] = time.perf_counter,
+                  observe: DriveTaps | None = None) -> tuple[list[EpisodeRecord], dict[str, bool]]:
     """Every method of ``config`` through one episode (in method order), scored; and
-    what kind of episode it is (its route turns, the logged ego stops on it)."""
+    what kind of episode it is (its route turns, the logged ego stops on it).
+
+    ``observe`` gives each closed-loop episode its observer (the page's scenes, the recording).
+    """
     world = EpisodeWorld.build(spec)
     kind = {"turn": world.has_turn(), "stop": world.has_stop()}
     records = []
     for method in config.methods:
         episode_config = EpisodeConfig(mode=config.agents, render=render if method in SERVICE_METHODS else BASELINE_RENDER,
                                        budget_s=config.budget_ms / 1e3)
-        result = run_episode(world, factory.make(method), episode_config, clock)
+        observer = None if observe is None else observe(world.episode_id, method)
+        try:
+            result = run_episode(world, factory.make(method), episode_config, clock, observer)
+        finally:
+            if observer is not None:
+                observer.close()
         closed = scoring.score_closed_loop(result.ego, result.agents, result.map, result.signals, result.route_length_m)
         cases = run_pdm(world, factory.make(method), episode_config, clock, every=config.pdm_every) if config.pdm_every else []
         records.append(EpisodeRecord(index, method, result, closed, tuple(c.result for c in cases),
@@ -149,11 +175,13 @@ class DriveRun:
 
 def run_drive(config: DriveConfig, target: ServiceTarget | None = None, ego_mlp_path: Path | None = None,
               progress: Callable[[str], None] | None = None, clock: Callable[[], float] = time.perf_counter,
-              connect: Callable[[ServiceTarget], ServiceConnection] = ServiceConnection) -> DriveRun:
+              connect: Callable[[ServiceTarget], ServiceConnection] = ServiceConnection,
+              observe: DriveTaps | None = None) -> DriveRun:
     """Drive every episode with every method; ``target`` is needed for the served methods.
 
     ``progress`` gets a line per finished episode; ``clock`` times the planner calls;
-    ``connect`` makes the service connection (tests wrap it to act mid-episode).
+    ``connect`` makes the service connection (tests wrap it to act mid-episode);
+    ``observe`` watches and records the closed-loop episodes (``--watch``, ``--record``).
     """
     if config.needs_service and target is None:
         served = ", ".join(m for m in config.methods if m in SERVICE_METHODS)
@@ -170,7 +198,8 @@ def run_drive(config: DriveConfig, target: ServiceTarget | None = None, ego_mlp_
         results: dict[int, list[EpisodeRecord]] = {}
         kinds: dict[int, dict[str, bool]] = {}
         with concurrent.futures.ThreadPoolExecutor(max_workers=config.workers) as pool:
-            futures = {pool.submit(drive_episode, i, spec, config, factory, render, clock): i for i, spec in enumerate(specs)}
+            futures = {pool.submit(drive_episode, i, spec, config, factory, render, clock, observe): i
+                       for i, spec in enumerate(specs)}
             for future in concurrent.futures.as_completed(futures):
                 i = futures[future]
                 results[i], kinds[i] = future.result()
@@ -242,6 +271,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, required=True, help="write the per-method summary here")
     parser.add_argument("--markdown", type=Path, help="write the Markdown table here")
     parser.add_argument("--out", type=Path, help="per-episode CSV, BEV figures and a summary figure here")
+    parser.add_argument("--watch", metavar="[HOST:]PORT",
+                        help="show each episode live in the viewer page with its scene (served here on PORT, "
+                             "loopback unless HOST is given; 0: any free port); one URL printed per episode")
+    parser.add_argument("--record", type=Path, metavar="DIR",
+                        help="write each episode and method to DIR/<episode id>.<method>.mcap (Foxglove schemas)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -255,12 +289,21 @@ def run(args: argparse.Namespace) -> int:
                                    image_format=args.image_format, intra_op_threads=args.threads)
         if config.needs_service and target is None:
             raise ValueError("the methods model, prior and model_no_ego need the service: give --url or --model-dir")
+        watch = None if args.watch is None else WatchAddress.parse(args.watch)
+        if args.record is not None and args.record.exists() and not args.record.is_dir():
+            raise ValueError(f"--record {args.record}: not a directory")
     except ValueError as exc:
         print(f"resworld drive: {exc}", file=sys.stderr)
         return 2
+    say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     try:
-        result = run_drive(config, target, args.ego_mlp, progress=lambda line: print(line, file=sys.stderr, flush=True))
+        with contextlib.ExitStack() as stack:
+            taps, connect = observers(config, target, watch, args.record, stack, say)
+            result = run_drive(config, target, args.ego_mlp, progress=say, connect=connect, observe=taps)
     except FileNotFoundError as exc:  # ego-MLP weights
+        print(f"resworld drive: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the --watch address is taken, --record cannot be written
         print(f"resworld drive: {exc}", file=sys.stderr)
         return 2
     except DriveServiceError as exc:  # the service refused or lost a frame beyond the retries
@@ -269,6 +312,71 @@ def run(args: argparse.Namespace) -> int:
     write_outputs(result, args.json, args.markdown, args.out)
     print(markdown_table(result.summary["rows"]), end="")
     return 0
+
+
+def observers(config: DriveConfig, target: ServiceTarget | None, watch: WatchAddress | None, record_dir: Path | None,
+              stack: contextlib.ExitStack, say: Callable[[str], None] = print,
+              ) -> tuple[DriveTaps | None, Callable[[ServiceTarget], ServiceConnection]]:
+    """The run's observers and service connection for ``--watch`` and ``--record`` (``watch.py``).
+
+    With ``--watch`` and ``--model-dir`` the in-process service is served on the watch
+    address (with the scene route) and the drive plans through it over loopback, so the
+    page, its watch and the scenes share one origin; with ``--url`` the watch address
+    serves the scenes alone and the page is the service's. Servers close with ``stack``.
+    """
+    if watch is None and record_dir is None:
+        return None, ServiceConnection
+    hub = None if watch is None else SceneHub()
+    plan_target = target
+    url: Callable[[SceneEntry], str] | None = None
+    if watch is not None:
+        if target is not None and target.model_dir is not None and config.needs_service:
+            from service.app import create_app
+            from service.cli import uvicorn_options
+
+            settings = in_process_settings(target.model_dir, target.intra_op_threads)
+            app = create_app(settings)
+            add_scene_routes(app, hub)
+            server = stack.enter_context(WatchServer(app, watch, {**uvicorn_options(settings), "log_level": "warning"}))
+            stack.callback(hub.shutdown)  # before the server stops: the scene sockets end, not hang
+            plan_target = replace(target, url=server.url, model_dir=None)
+            page, scenes = server.url, None
+        else:
+            server = stack.enter_context(WatchServer(scene_app(hub), watch))
+            stack.callback(hub.shutdown)
+            page = target.url if (target is not None and target.url is not None and config.needs_service) else server.url
+            scenes = None if page == server.url else server.url
+        token = None if target is None else target.api_key
+
+        def page_url(entry: SceneEntry) -> str:
+            return viewer_url(page, entry.key, entry.session_id, scenes, token)
+
+        url = page_url
+
+    replies: ReplyLog | None = None
+    sink: Callable[[SceneEntry], EpisodeRecording] | None = None
+    if record_dir is not None:
+        record_dir.mkdir(parents=True, exist_ok=True)
+        replies = ReplyLog()
+        meta = {"seed": config.seed, "agents": config.agents, "budget_ms": config.budget_ms}
+
+        def recorder(entry: SceneEntry) -> EpisodeRecording:
+            return EpisodeRecording(record_target(record_dir, entry.key, entry.episode_id, entry.method, entry.session_id,
+                                                  meta), replies)
+
+        sink = recorder
+
+    taps = DriveTaps(hub, sink, url, say)
+    taps.announce([SceneEntry(session_id_for(s.episode_id, m), s.episode_id, m,
+                              session_id_for(s.episode_id, m) if m in SERVICE_METHODS else None)
+                   for s in config.specs() for m in config.methods])
+
+    def connect(given: ServiceTarget) -> ServiceConnection:
+        # the run's target stays as given (the summary says where the model ran); the plans go to plan_target
+        t = plan_target if plan_target is not None else given
+        return RecordingConnection(t, replies) if replies is not None else ServiceConnection(t)
+
+    return taps, connect
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Protocol
 
 import numpy as np
 
@@ -136,7 +137,47 @@ class EpisodeResult:
         return float(min(self.progress_m / self.route_length_m, 1.0))
 
 
-def _privileged(world: EpisodeWorld, traffic: Traffic, state: EgoState, t: float, route_s: float) -> PrivilegedView:
+@dataclass(frozen=True, eq=False)
+class PlanStep:
+    """One replanning step of ``run_episode`` as it happened, for an :class:`EpisodeObserver`.
+
+    ``states`` and ``boxes``/``speeds`` run from the episode start to now (one entry per
+    10 Hz control step, the last one the current step's: ``states[-1] is state``);
+    ``plan`` is the returned plan (planning frame of ``state``), ``latency_s`` its call time.
+    """
+
+    world: EpisodeWorld
+    traffic: Traffic
+    planner: str
+    inp: PlannerInput
+    state: EgoState
+    t: float
+    route_s: float
+    progress_m: float
+    plan: np.ndarray
+    latency_s: float
+    budget_s: float
+    states: tuple[EgoState, ...]
+    boxes: tuple[np.ndarray, ...]
+    speeds: tuple[np.ndarray, ...]
+    vehicle: VehicleParams
+    tracker: TrackerParams
+
+
+class EpisodeObserver(Protocol):
+    """Sees every replanning step of an episode and its end (the live viewer, recordings).
+
+    Called on the driving thread, right after each plan; it must not keep the driving
+    waiting (``resworld_drive.watch`` queues without blocking). What it raises ends the episode.
+    """
+
+    def on_plan(self, step: PlanStep) -> None: ...
+
+    def on_end(self, result: "EpisodeResult") -> None: ...
+
+
+def privileged_view(world: EpisodeWorld, traffic: Traffic, state: EgoState, t: float, route_s: float) -> PrivilegedView:
+    """The reference planner's view of ``traffic`` at time ``t`` with the ego at ``state``."""
     boxes, speed = traffic.agents(t)
     return PrivilegedView(route=world.route.extended, route_length_m=world.route.length, route_s=route_s,
                           agent_boxes=boxes, agent_speed=speed, agent_kind=traffic.kind, stop_lines=world.stop_line_ends,
@@ -168,13 +209,16 @@ def planner_input(world: EpisodeWorld, traffic: Traffic, state: EgoState, t: flo
         ego_to_global=pose,
         ego_status=state.ego_status(),
         command=world.command(state, route_s),
-        privileged=_privileged(world, traffic, state, t, route_s) if privileged else None,
+        privileged=privileged_view(world, traffic, state, t, route_s) if privileged else None,
     )
 
 
 def run_episode(world: EpisodeWorld, planner: Planner, config: EpisodeConfig = EpisodeConfig(),
-                clock: Callable[[], float] = time.perf_counter) -> EpisodeResult:
-    """Drive one episode closed-loop (module docstring); ``planner.finish`` runs whatever happens."""
+                clock: Callable[[], float] = time.perf_counter, observer: EpisodeObserver | None = None) -> EpisodeResult:
+    """Drive one episode closed-loop (module docstring); ``planner.finish`` runs whatever happens.
+
+    ``observer`` sees each replanning step after its plan (outside the timed call) and the result.
+    """
     vehicle = config.vehicle
     episode_id = world.episode_id
     traffic = world.traffic(config.mode)
@@ -210,6 +254,10 @@ def run_episode(world: EpisodeWorld, planner: Planner, config: EpisodeConfig = E
                 plans.append(plan)
                 plan_times.append(t)
                 reference, plan_t0 = Reference.from_plan(state, plan), t
+                if observer is not None:
+                    observer.on_plan(PlanStep(world, traffic, planner.name, inp, state, t, route_s, float(progress), plan,
+                                              latencies[-1], config.budget_s, tuple(states), tuple(boxes), tuple(speeds),
+                                              vehicle, config.tracker))
             assert reference is not None, "the first control step is a replanning step"
             accel, rate = control(state, reference, t - plan_t0, vehicle, config.tracker, dt)
             new = step(state, accel, rate, dt, vehicle)
@@ -239,7 +287,7 @@ def run_episode(world: EpisodeWorld, planner: Planner, config: EpisodeConfig = E
 
     time_s = np.array(times)
     ego = ego_trajectory(states, vehicle, time_s)
-    return EpisodeResult(
+    result = EpisodeResult(
         episode_id=episode_id,
         planner=planner.name,
         mode=config.mode,
@@ -256,6 +304,9 @@ def run_episode(world: EpisodeWorld, planner: Planner, config: EpisodeConfig = E
         plans=np.array(plans).reshape(-1, 6, 2),
         plan_times_s=np.array(plan_times),
     )
+    if observer is not None:
+        observer.on_end(result)
+    return result
 
 
 # --------------------------------------------------------------------------- NAVSIM-style PDM starts

@@ -202,16 +202,21 @@ class ServiceConnection:
 def _start_app(model_dir: Path, intra_op_threads: int) -> Any:
     """The service app for ``model_dir`` with its lifespan running (starlette TestClient)."""
     from service.app import create_app
-    from service.settings import Settings
 
     with warnings.catch_warnings():  # starlette's TestClient nags about its httpx transport once, at import
         warnings.simplefilter("ignore")
         from fastapi.testclient import TestClient
 
+    return TestClient(create_app(in_process_settings(model_dir, intra_op_threads)), base_url=IN_PROCESS_URL).__enter__()
+
+
+def in_process_settings(model_dir: Path, intra_op_threads: int) -> Any:
+    """The settings of a service the drive runs itself (here, or on its ``--watch`` address)."""
+    from service.settings import Settings
+
     # One frame per batch: a frame's plan then cannot depend on which other episodes'
     # frames shared its onnxruntime batch, so --workers N gives --workers 1's numbers.
-    settings = Settings(model_dir=model_dir, max_batch_size=1, intra_op_threads=intra_op_threads)
-    return TestClient(create_app(settings), base_url=IN_PROCESS_URL).__enter__()
+    return Settings(model_dir=Path(model_dir), max_batch_size=1, intra_op_threads=intra_op_threads)
 
 
 def session_id_for(episode_id: str, method: str) -> str:

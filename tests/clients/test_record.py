@@ -309,7 +309,7 @@ def test_bev_grid_puts_each_cell_where_the_planning_frame_has_it():
 
     norm = np.zeros((30, 60), np.float32)  # rows: ego y over -15..15, columns: ego x over -30..30
     norm[25, 50] = 3.0  # ego (x, y) = (20.5, 10.5): planning (-10.5, 20.5)
-    message = record.bev_message(heatmap_payload(norm, (-30.0, 30.0), (-15.0, 15.0)), record._stamp(0))
+    message = record.bev_message(heatmap_payload(norm, (-30.0, 30.0), (-15.0, 15.0)), record.to_stamp(0))
     grid = _decoder(fg.Grid.get_schema())(message.encode())
     assert grid.column_count == 30 and grid.frame_id == "planning"
     data = np.frombuffer(grid.data, dtype=[("norm", "<f4"), ("intensity", "u1")]).reshape(-1, grid.column_count)

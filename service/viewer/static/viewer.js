@@ -1,12 +1,17 @@
 // ResWorld viewer: follows one session through WS /v1/sessions/{id}/watch, keeps its last
 // KEPT_FRAMES frames, and draws the one shown (the newest, unless paused or scrubbed back).
-// Plain browser JavaScript, no dependencies, no build step (docs/viewer.md).
+// With ?scene= (a drive episode: resworld drive --watch) it also follows that episode's scene
+// socket and draws the scene (lanes, agents, route, reference and driven paths, scores) of the
+// shown frame under the plan. Plain browser JavaScript, no dependencies, no build step (docs/viewer.md).
 "use strict";
 
 (() => {
   const params = new URLSearchParams(location.search);
   const sessionId = params.get("session_id");
   const token = params.get("token");
+  const sceneParam = params.get("scene"); // ws(s):// URL or a path on this origin (WS /v1/scenes/{key})
+  const SCENE_LAYERS = ["lanes", "agents", "route", "reference", "driven"];
+  const layersParam = params.get("layers");
 
   // the BEV panel: planning frame, metres (x right, y forward), ego at the origin
   const VIEW = { xMin: -17, xMax: 17, yMin: -30, yMax: 34, pxPerM: 10, gridM: 5 };
@@ -23,6 +28,14 @@
     cached: [200, 200, 200], // grey: small crosses
     ego: "#ffffff", // white triangle pointing forward
     reset: [204, 121, 167], // reddish purple: resets on the timeline and the latency chart
+    // the scene of a drive episode, under the plan
+    lane: [255, 255, 255], // white, faint: thin solid boundaries, dashed lane centres
+    route: [0, 114, 178], // blue: a wide translucent band
+    reference: [240, 228, 66], // yellow: dotted line, hollow diamond waypoints
+    driven: [200, 200, 200], // light grey: dash-dot line behind the ego
+    vehicle: [213, 94, 0], // vermillion: box outline, the front edge bold
+    pedestrian: [204, 121, 167], // reddish purple: filled dots
+    static: [120, 120, 120], // grey: filled boxes
   };
   const OTHER_DASH = { right: [2, 4], left: [10, 4], straight: [10, 4, 2, 4] };
   const FINAL_WIDTH = 4;
@@ -51,6 +64,7 @@
     const w = Math.round(canvas.clientWidth);
     if (w > 0 && canvas.width !== w) canvas.width = w;
   };
+  const sceneLayers = new Set(layersParam === null ? SCENE_LAYERS : layersParam.split(",").filter((l) => SCENE_LAYERS.includes(l)));
   const bev = $("bev");
   const ctx = bev.getContext("2d", { willReadFrequently: true });
   const state = {
@@ -68,13 +82,25 @@
     retryAt: 0,
     waypointTimes: null,
   };
+  // the scene socket (?scene=): its hello, the last KEPT_FRAMES scenes (oldest first), the episode's end
+  const scene = {
+    socket: null,
+    socketState: "closed",
+    hello: null,
+    kept: [],
+    end: null,
+    received: 0,
+    dropped: 0,
+    fatal: null,
+    backoff: BACKOFF_MS.first,
+  };
 
   function project(x, y) {
     return [(x - VIEW.xMin) * VIEW.pxPerM, (VIEW.yMax - y) * VIEW.pxPerM];
   }
 
   // hooks for tests and for anyone poking at the page from the console
-  window.resworldViewer = { project, view: VIEW, colors: COLORS, finalWidth: FINAL_WIDTH, keptFrames: KEPT_FRAMES, sessionIdMax: SESSION_ID_MAX, state };
+  window.resworldViewer = { project, view: VIEW, colors: COLORS, finalWidth: FINAL_WIDTH, keptFrames: KEPT_FRAMES, sessionIdMax: SESSION_ID_MAX, state, scene, sceneLayers };
 
   function authHeaders() {
     return token ? { Authorization: `Bearer ${token}` } : {};
@@ -228,6 +254,54 @@
     c.restore();
   }
 
+  function diamondMark(c, px, py, color, size, filled) {
+    c.save();
+    c.beginPath();
+    c.moveTo(px, py - size);
+    c.lineTo(px + size, py);
+    c.lineTo(px, py + size);
+    c.lineTo(px - size, py);
+    c.closePath();
+    if (filled) {
+      c.fillStyle = rgb(color);
+      c.fill();
+    } else {
+      c.strokeStyle = rgb(color);
+      c.lineWidth = 1.5;
+      c.stroke();
+    }
+    c.restore();
+  }
+
+  function dotMark(c, px, py, color) {
+    c.fillStyle = rgb(color);
+    c.beginPath();
+    c.arc(px, py, 3, 0, 2 * Math.PI);
+    c.fill();
+  }
+
+  // an agent's box from its corners (front-left, front-right, rear-right, rear-left)
+  function boxMark(c, corners, kind) {
+    const color = COLORS[kind];
+    c.save();
+    c.beginPath();
+    corners.forEach(([px, py], i) => (i ? c.lineTo(px, py) : c.moveTo(px, py)));
+    c.closePath();
+    c.fillStyle = rgba(color, kind === "static" ? 0.55 : 0.22);
+    c.fill();
+    c.strokeStyle = rgb(color);
+    c.lineWidth = 1;
+    c.stroke();
+    if (kind === "vehicle") {
+      c.lineWidth = 3;
+      c.beginPath();
+      c.moveTo(...corners[0]);
+      c.lineTo(...corners[1]);
+      c.stroke();
+    }
+    c.restore();
+  }
+
   function egoMark(c, px, py) {
     c.fillStyle = COLORS.ego;
     c.beginPath();
@@ -284,6 +358,40 @@
 
   const otherModes = (msg) => Object.keys(msg.modes || {}).filter((name) => name !== msg.command);
 
+  // ------------------------------------------------------------------ the scene layer
+
+  // the scene of the shown frame: the one of its timestamp, else the newest before it; with no
+  // watched session (a baseline's episode) the newest
+  function sceneFor(msg) {
+    const kept = scene.kept;
+    if (!kept.length) return null;
+    if (!msg) return kept[kept.length - 1];
+    let best = null;
+    for (const s of kept) if (s.timestamp <= msg.timestamp + 1e-6) best = s;
+    return best;
+  }
+
+  const projected = (points) => points.map(([x, y]) => project(x, y));
+
+  function drawScene(s) {
+    if (sceneLayers.has("route")) for (const p of s.route) strokePath(ctx, projected(p), rgba(COLORS.route, 0.45), 12);
+    if (sceneLayers.has("lanes")) {
+      for (const p of s.lanes.lines) strokePath(ctx, projected(p), rgba(COLORS.lane, 0.32), 1);
+      for (const p of s.lanes.centres) strokePath(ctx, projected(p), rgba(COLORS.lane, 0.16), 1, [4, 6]);
+    }
+    if (sceneLayers.has("agents")) {
+      for (const a of s.agents) {
+        if (a.kind === "pedestrian") dotMark(ctx, ...project(...a.xy), COLORS.pedestrian);
+        else boxMark(ctx, projected(a.corners), a.kind);
+      }
+    }
+    if (sceneLayers.has("driven") && s.driven.length > 1) strokePath(ctx, projected(s.driven), COLORS.driven, 1.5, [6, 3, 1, 3]);
+    if (sceneLayers.has("reference")) {
+      strokePath(ctx, trajectory(s.reference), COLORS.reference, 2, [2, 4]);
+      for (const [x, y] of s.reference) diamondMark(ctx, ...project(x, y), COLORS.reference, 4, false);
+    }
+  }
+
   function drawBev(msg) {
     ctx.fillStyle = rgb(COLORS.background);
     ctx.fillRect(0, 0, bev.width, bev.height);
@@ -298,7 +406,16 @@
       ctx.restore();
     }
     drawGrid();
-    if (!msg) return;
+    const shownScene = sceneFor(msg);
+    if (shownScene) drawScene(shownScene);
+    if (!msg) {
+      if (!shownScene) return;
+      // no watched session (a baseline): the scene's plan is the plan
+      egoMark(ctx, ...project(0, 0));
+      strokePath(ctx, trajectory(shownScene.plan), COLORS.final, FINAL_WIDTH);
+      for (const [x, y] of shownScene.plan) squareMark(ctx, ...project(x, y), COLORS.final);
+      return;
+    }
     for (const c of msg.cached_ego) crossMark(ctx, ...project(...c.xy), COLORS.cached);
     for (const h of msg.ego_history) if (h.slot > 0 && !h.stand_in) ringMark(ctx, ...project(...h.xy), COLORS.history);
     // the other modes first, each labelled with its command at its end; the commanded mode on top
@@ -330,6 +447,24 @@
       ["cached frames", (c) => { crossMark(c, 8, 6, COLORS.cached); crossMark(c, 20, 6, COLORS.cached); }],
       ["ego (forward up)", (c) => { c.save(); c.translate(14, 7); c.scale(0.55, 0.55); egoMark(c, 0, 0); c.restore(); }],
     );
+    if (!sceneFor(msg)) return entries;
+    // the scene's marks, only while a scene is drawn, each only with its layer on
+    const has = (layer) => sceneLayers.has(layer);
+    if (has("route")) entries.push(["route", line(rgba(COLORS.route, 0.45), 8)]);
+    if (has("lanes")) {
+      entries.push(["lane boundaries", line(rgba(COLORS.lane, 0.32), 1)], ["lane centres", line(rgba(COLORS.lane, 0.16), 1, [4, 6])]);
+    }
+    if (has("agents")) {
+      entries.push(
+        ["vehicle (front edge bold)", (c) => boxMark(c, [[22, 2], [22, 10], [6, 10], [6, 2]], "vehicle")],
+        ["pedestrian", (c) => dotMark(c, 14, 6, COLORS.pedestrian)],
+        ["static object", (c) => boxMark(c, [[20, 1], [20, 11], [8, 11], [8, 1]], "static")],
+      );
+    }
+    if (has("reference")) {
+      entries.push(["reference planner", line(COLORS.reference, 2, [2, 4], (c) => { diamondMark(c, 8, 6, COLORS.reference, 4, false); diamondMark(c, 20, 6, COLORS.reference, 4, false); })]);
+    }
+    if (has("driven")) entries.push(["driven path", line(COLORS.driven, 1.5, [6, 3, 1, 3])]);
     return entries;
   }
 
@@ -594,6 +729,7 @@
     showLegend(msg);
     showPlan(msg);
     showCameras(msg.thumbnails);
+    showScene();
     redrawKept();
   }
 
@@ -635,6 +771,199 @@
   $("step-back").addEventListener("click", () => showAt(shownIndex() - 1));
   $("step-forward").addEventListener("click", () => showAt(shownIndex() + 1));
   $("scrub").addEventListener("input", (event) => showAt(Number(event.target.value)));
+
+  // ------------------------------------------------------------------ the scene's text and scores
+
+  const percent = (v) => `${(100 * v).toFixed(1)} %`;
+
+  function sceneSummary(s) {
+    const count = (kind) => s.agents.filter((a) => a.kind === kind).length;
+    const ahead = s.agents
+      .filter((a) => a.kind !== "static" && Math.abs(a.xy[0]) < 2 && a.xy[1] > 0)
+      .map((a) => a.xy[1])
+      .sort((a, b) => a - b)[0];
+    const last = s.reference[s.reference.length - 1];
+    const parts = [
+      `${count("vehicle")} vehicles, ${count("pedestrian")} pedestrians, ${count("static")} static objects around`,
+      ahead === undefined ? "none ahead in the ego's lane" : `nearest ahead ${ahead.toFixed(1)} m`,
+      last ? `reference ${last[1].toFixed(1)} m ahead in ${seconds(waypointTimes(s.reference.length)[s.reference.length - 1])}` : "no reference path",
+      `route completion ${percent(s.scores.route_completion)}`,
+    ];
+    return `scene at ${seconds(s.timestamp)}: ${parts.join("; ")}`;
+  }
+
+  function infractionText(counts) {
+    const found = Object.entries(counts).filter(([, n]) => n > 0);
+    return found.length ? found.map(([kind, n]) => `${kind.replace(/_/g, " ")} ${n}`).join(" · ") : "none";
+  }
+
+  function pdmText(p) {
+    if (!p) return "-";
+    return `PDMS ${p.pdms.toFixed(2)} · NC ${fixed(p.nc, 2)} · DAC ${fixed(p.dac, 2)} · TTC ${fixed(p.ttc, 2)} · EP ${p.ep.toFixed(2)} · C ${fixed(p.comfort, 2)}`;
+  }
+
+  // the page of another method of the same episode: its session (served methods) and its scene
+  function methodHref(entry) {
+    const query = new URLSearchParams();
+    if (entry.session_id) query.set("session_id", entry.session_id);
+    const here = sceneParam.lastIndexOf("/");
+    query.set("scene", `${sceneParam.slice(0, here + 1)}${encodeURIComponent(entry.key)}`);
+    if (layersParam !== null) query.set("layers", layersParam);
+    if (token) query.set("token", token);
+    return `${location.pathname}?${query}`;
+  }
+
+  // links to the keys of `entries`, each named by `name(entry)`, the page's own marked
+  function showLinks(box, entries, name) {
+    const hello = scene.hello;
+    if (!hello || !entries || !entries.length) {
+      box.textContent = "-";
+      return;
+    }
+    box.replaceChildren(
+      ...entries.map((entry) => {
+        const a = document.createElement("a");
+        a.href = methodHref(entry);
+        a.textContent = name(entry);
+        if (entry.key === hello.key) {
+          a.className = "current";
+          a.setAttribute("aria-current", "page");
+        }
+        return a;
+      }),
+    );
+  }
+
+  function showMethods() {
+    const hello = scene.hello;
+    showLinks($("scene-methods"), hello && hello.methods, (e) => e.method);
+    showLinks($("scene-episodes"), hello && hello.episodes, (e) => e.episode_id);
+  }
+
+  function sceneStateText() {
+    if (scene.fatal) return scene.fatal;
+    if (scene.socketState !== "open") return scene.received ? "reconnecting" : "connecting";
+    if (scene.end) return `ended: ${scene.end.end_reason}`;
+    if (!scene.received) return scene.hello && !scene.hello.known ? "unknown episode · waiting" : "waiting for the first step";
+    return "driving";
+  }
+
+  function showScene() {
+    if (!sceneParam) return;
+    const s = sceneFor(state.shown);
+    const end = scene.end && scene.end.scores;
+    // the newest scene shown after the end: its scores are the episode's last
+    const scores = s ? (end && s === scene.kept[scene.kept.length - 1] ? end : s.scores) : null;
+    const hello = scene.hello;
+    $("scene-episode").textContent = hello && hello.episode_id ? `${hello.episode_id} · ${hello.method}` : (s ? `${s.episode_id} · ${s.method}` : "-");
+    $("scene-state").textContent = `${sceneStateText()}${scene.dropped ? ` · ${scene.dropped} dropped` : ""}`;
+    const rc = $("scene-route-completion");
+    rc.textContent = scores ? `${percent(scores.route_completion)} (${scores.progress_m.toFixed(1)} of ${scores.route_length_m.toFixed(0)} m)` : "-";
+    rc.dataset.value = scores ? String(scores.route_completion) : "";
+    $("scene-driving-score").textContent = scores ? `${scores.driving_score.toFixed(3)} (penalty ${scores.penalty.toFixed(2)})` : "-";
+    $("scene-infractions").textContent = scores ? infractionText(scores.infractions) : "-";
+    $("scene-pdm").textContent = scores ? pdmText(scores.pdm) : "-";
+    $("scene-latency").textContent = scores
+      ? `${scores.latency_ms.toFixed(1)} ms (mean ${scores.mean_latency_ms.toFixed(1)} ms; ${scores.budget_misses} over ${scores.budget_ms.toFixed(0)} ms)`
+      : "-";
+    $("scene-motion").textContent = scores ? `${scores.speed_mps.toFixed(1)} m/s · ${scores.command} · step ${scores.step}` : "-";
+    $("scene-summary").textContent = s ? sceneSummary(s) : "no scene yet";
+    showMethods();
+  }
+
+  function showSceneLayers() {
+    const box = $("scene-layers");
+    box.replaceChildren(
+      ...SCENE_LAYERS.map((layer) => {
+        const label = document.createElement("label");
+        const input = document.createElement("input");
+        input.type = "checkbox";
+        input.checked = sceneLayers.has(layer);
+        input.dataset.layer = layer;
+        input.addEventListener("change", () => {
+          if (input.checked) sceneLayers.add(layer);
+          else sceneLayers.delete(layer);
+          redrawShown();
+        });
+        label.append(input, ` ${layer}`);
+        return label;
+      }),
+    );
+  }
+
+  function redrawShown() {
+    drawBev(state.shown);
+    showLegend(state.shown);
+    showScene();
+  }
+
+  function receiveScene(msg) {
+    scene.received += 1;
+    scene.dropped = msg.dropped_scenes || 0;
+    const kept = scene.kept;
+    // a re-sent latest scene (a reconnect's) replaces its own copy
+    if (kept.length && kept[kept.length - 1].timestamp >= msg.timestamp) {
+      while (kept.length && kept[kept.length - 1].timestamp >= msg.timestamp) kept.pop();
+    }
+    kept.push(msg);
+    if (kept.length > KEPT_FRAMES) kept.shift();
+    if (!state.paused) redrawShown();
+    else showScene();
+  }
+
+  function sceneUrl() {
+    const url = new URL(sceneParam, location.href);
+    if (url.protocol === "http:") url.protocol = "ws:";
+    else if (url.protocol === "https:") url.protocol = "wss:";
+    if (url.protocol !== "ws:" && url.protocol !== "wss:") return null;
+    return url.href;
+  }
+
+  function connectScene() {
+    const url = sceneUrl();
+    if (!url) {
+      scene.fatal = "scene must be a ws:// or wss:// URL or a path on this server";
+      showScene();
+      return;
+    }
+    scene.socketState = "connecting";
+    const socket = new WebSocket(url);
+    scene.socket = socket;
+    let refusal = null;
+    socket.onmessage = (event) => {
+      const msg = JSON.parse(event.data);
+      if (msg.error) {
+        refusal = msg.error;
+      } else if (msg.type === "hello") {
+        scene.hello = msg;
+        scene.socketState = "open";
+        scene.backoff = BACKOFF_MS.first;
+        showScene();
+      } else if (msg.type === "scene") {
+        receiveScene(msg);
+      } else if (msg.type === "end") {
+        scene.end = msg;
+        showScene();
+      }
+    };
+    socket.onclose = (event) => {
+      if (scene.socket !== socket) return;
+      scene.socketState = "closed";
+      if (event.code === 1008) {
+        scene.fatal = refusal ? `${refusal.code}: ${refusal.message}` : `refused (${event.code})`;
+        showScene();
+        return;
+      }
+      if (scene.end) {
+        showScene(); // the episode is over: the drive has moved on or stopped
+        return;
+      }
+      const wait = scene.backoff;
+      scene.backoff = Math.min(scene.backoff * 2, BACKOFF_MS.max);
+      setTimeout(connectScene, wait);
+      showScene();
+    };
+  }
 
   // ------------------------------------------------------------------ the watch stream
 
@@ -730,8 +1059,11 @@
 
   let listing = null;
 
-  // one request at a time: a frame of a session not yet listed asks too
+  // one request at a time: a frame of a session not yet listed asks too. A baseline's episode
+  // (a scene and no session) may be served by the drive alone, which has no session list.
+  const sceneOnly = !!sceneParam && !sessionId;
   function refreshSessions() {
+    if (sceneOnly) return Promise.resolve();
     if (!listing) listing = fetchSessions().finally(() => (listing = null));
     return listing;
   }
@@ -770,6 +1102,13 @@
   drawHeatScale();
   showLegend(null);
   showPlayback();
+  if (sceneParam) {
+    for (const id of ["scene-panel", "scene-summary", "scene-layers"]) $(id).hidden = false;
+    if (sceneOnly) $("sessions-scope").textContent = "A drive episode without a service session: its scene alone.";
+    showSceneLayers();
+    showScene();
+    connectScene();
+  }
   const problem = sessionId ? sessionIdProblem(sessionId) : null;
   if (sessionId) {
     $("session-id").textContent = sessionId;
