@@ -107,9 +107,14 @@ def wants_msgpack(request: Request, binary: bool) -> bool:
     return binary
 
 
-async def parse_off_loop(model: type[BaseModel], body: bytes, binary: bool) -> Any:
-    """:func:`parse`, on a worker thread for a large body so the event loop keeps serving."""
-    if len(body) > PARSE_OFF_LOOP_BYTES:
+async def parse_off_loop(model: type[BaseModel], body: bytes, binary: bool, msgpack_inline_bytes: int = PARSE_OFF_LOOP_BYTES) -> Any:
+    """:func:`parse`, on a worker thread for a large body so the event loop keeps serving.
+
+    Large is :data:`PARSE_OFF_LOOP_BYTES` for JSON (its base64 images are decoded while
+    it is parsed) and ``msgpack_inline_bytes`` for msgpack, whose binary images are only
+    copied (``Settings.inline_parse_max_bytes_msgpack``).
+    """
+    if len(body) > (msgpack_inline_bytes if binary else PARSE_OFF_LOOP_BYTES):
         return await asyncio.to_thread(parse, model, body, binary)
     return parse(model, body, binary)
 

@@ -5,7 +5,8 @@ table, history-store replication, metrics, decode pool, watchers) and, once an
 engine is attached, turns a list of validated frames into
 :class:`service.schemas.FrameResult` s. :meth:`PlanService.plan` reads in four steps:
 
-1. **ordering**: decode *every* frame (decode pool, off the event loop), then per
+1. **ordering**: decode *every* frame (on the event loop for a small request, else
+   on the decode pool; ``inline_decode_max_pixels``), then per
    session the frames in timestamp order; two frames of one session at one time are
    refused (409) before any work;
 2. **replays**: lock the sessions (sorted order), bring each hot copy up to the
@@ -61,7 +62,7 @@ from service.sessions import Admission, History, HistoryPolicy, Replay, SessionS
 from service.settings import Settings
 from service.store import open_store
 from service.types import BatchStats, CachedFrame, PlanJob, PlanOutput
-from service.validation import InputSpec, Prepared, join, prepare_frame
+from service.validation import InputSpec, Prepared, PrepareOptions, join, prepare_frame
 from service.watch import WatchHub
 
 if TYPE_CHECKING:
@@ -146,6 +147,7 @@ class PlanService:
         self.engine: Engine | None = None
         self.status = "loading"
         self.detail: str | None = None
+        self.prepare_options = PrepareOptions(vectorised_checks=settings.vectorised_checks, fast_digest=settings.fast_digest)
         self.decode_pool = concurrent.futures.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="resworld-decode")
         self.model_ref = ModelRef(name=manifest.model_name, version=manifest.model_version, hash=manifest.model_hash)
         self.metrics.bind(
@@ -354,7 +356,23 @@ class PlanService:
         return self._replies(frames, results, replays, sources, sessions, all_modes)
 
     async def _decode(self, frames: Sequence[FrameItem], deadline: float) -> list[Prepared]:
-        """Validate and decode every frame; 504 ``decode_timeout`` when that outlives the deadline."""
+        """Validate and decode every frame; 504 ``decode_timeout`` when that outlives the deadline.
+
+        A request of at most ``inline_decode_max_pixels`` is prepared right here on the
+        event loop, cameras one after the other: for tiny frames the two thread hops
+        there and back and the fan-out to the pool cost more than the decoding itself
+        (``resworld bench overhead``). Larger requests go to the decode pool, cameras in
+        parallel, and that wait is bounded by the deadline.
+        """
+        h, w = self.spec.image_hw
+        if len(frames) * len(self.spec.cameras) * h * w <= self.settings.inline_decode_max_pixels:
+            self.remaining(deadline)
+            prepared = [prepare_frame(frame, self.spec, field, map, self.prepare_options) for _, frame, field in frames]
+            if deadline - time.perf_counter() <= 0:
+                raise Timeout(
+                    "decoding the request's images outlived the request deadline (request_timeout_s)", code="decode_timeout"
+                )
+            return prepared
         try:
             return await asyncio.wait_for(asyncio.to_thread(self._prepare_all, frames), self.remaining(deadline))
         except TimeoutError:
@@ -365,7 +383,7 @@ class PlanService:
     def _prepare_all(self, frames: Sequence[FrameItem]) -> list[Prepared]:
         # runs off the decode pool (asyncio.to_thread) and fans the cameras out to it: a pool
         # worker that waited on its own pool could deadlock once every worker did
-        return [prepare_frame(frame, self.spec, field, self.decode_pool.map) for _, frame, field in frames]
+        return [prepare_frame(frame, self.spec, field, self.decode_pool.map, self.prepare_options) for _, frame, field in frames]
 
     @staticmethod
     def _ordering(frames: Sequence[FrameItem], prepared: Sequence[Prepared]) -> dict[str, list[int]]:

@@ -91,6 +91,29 @@ class Settings(BaseSettings):
         "for that address only (0: no share)",
     )
 
+    # --- the request path's fast implementations (docs/architecture.md, "Request path"; `resworld bench overhead`)
+    vectorised_checks: bool = Field(
+        True,
+        description="check the numbers of all cameras of a frame at once; a frame that fails goes through the per-camera "
+        "checks, which name its first error (false: per-camera checks always, the reference path)",
+    )
+    fast_digest: bool = Field(
+        True, description="compute a frame's replay digest from its known fields directly (the same value as the generic walk)"
+    )
+    inline_decode_max_pixels: int = Field(
+        600_000,
+        ge=0,
+        description="a request whose frames hold at most this many pixels (frames x cameras x height x width) is validated "
+        "and decoded on the event loop, with no thread hop; larger ones fan their cameras out to the decode pool (0: always "
+        "the pool). The default takes tiny frames (147 456 pixels each) inline and every official one (1 081 344) to the pool",
+    )
+    inline_parse_max_bytes_msgpack: int = Field(
+        4 * 1024 * 1024,
+        ge=0,
+        description="msgpack bodies up to this size are parsed on the event loop (binary images are a copy, not a decode); "
+        "larger ones, and JSON bodies over 256 KiB, on a worker thread",
+    )
+
     # --- connections (service/connections.py; docs/api.md, "Slow and hostile clients")
     header_timeout_s: float = Field(
         5.0, gt=0, description="a request head not complete this long after the connection opened (or its first byte) gets 408 and is closed"

@@ -19,7 +19,7 @@ from resworld.geometry import can_bus_row, check_rigid, pose_from_record
 from service.decode import decode_image, raw_pixels
 from service.types import FrameInput
 from service.errors import InvalidInput, field_path
-from service.schemas import UNIT_QUATERNION_TOLERANCE, CameraInput, FrameBase
+from service.schemas import UNIT_QUATERNION_TOLERANCE, CameraInput, FrameBase, LoggedPose, RawPixels
 
 # last named field of a pydantic error location -> error code
 FIELD_CODES = {
@@ -181,6 +181,12 @@ def check_input_intrinsics(
 
 
 def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.ndarray, ...]:
+    """One camera's checks in the contract's order (calibration, image, then the calibration on the image).
+
+    The reference path: :func:`prepare_frame` runs it per camera when the vectorised
+    checks (:func:`plausible_cameras`) do not pass, so the error a frame gets is the
+    first one this order meets.
+    """
     ranges = spec.ranges
     k = np.asarray(cam.intrinsics, dtype=np.float64)
     check_intrinsics(k, join(field, "intrinsics"), ranges)
@@ -201,14 +207,86 @@ def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.nd
         )
     post_tran = np.zeros(3) if cam.post_tran is None else np.asarray(cam.post_tran, dtype=np.float64)
     check_range(post_tran, ranges.max_abs_post_tran_px, "post_tran entries (pixels)", join(field, "post_tran"), "bad_augmentation")
-    if cam.image is not None:
-        pixels = decode_image(cam.image, spec.image_hw, spec.max_pixels, join(field, "image"))
-    else:
-        assert cam.pixels is not None, "schema guarantees image or pixels"
-        pixels = raw_pixels(cam.pixels.shape, cam.pixels.data, spec.image_hw, spec.max_pixels, join(field, "pixels"))
+    pixels = decode_camera(cam, spec, field)
     # after the image: its size is what these ranges are relative to, and a wrong size is the first thing to fix
     check_input_intrinsics(k, post_rot, post_tran, spec.image_hw, join(field, "intrinsics"), ranges)
     return pixels, k, c2e, post_rot, post_tran
+
+
+def decode_camera(cam: CameraInput, spec: InputSpec, field: str) -> np.ndarray:
+    """The camera's image as uint8 RGB (H, W, 3): a JPEG/PNG decoded, or raw pixels size-checked."""
+    if cam.image is not None:
+        return decode_image(cam.image, spec.image_hw, spec.max_pixels, join(field, "image"))
+    assert cam.pixels is not None, "schema guarantees image or pixels"
+    return raw_pixels(cam.pixels.shape, cam.pixels.data, spec.image_hw, spec.max_pixels, join(field, "pixels"))
+
+
+# a computed quantity (a determinant, a product of matrices) passes the vectorised checks only
+# this far inside its bound: batched and per-matrix numpy may round its last bit differently,
+# and a value on the bound is left to the reference checks to decide
+_INSIDE = 1e-9
+
+
+def _within(values: np.ndarray, low: float, high: float) -> bool:
+    """Every value inside [low, high] by more than the rounding margin (NaN: False)."""
+    pad = _INSIDE * max(abs(low), abs(high), 1.0)
+    return bool(np.all((values >= low + pad) & (values <= high - pad)))
+
+
+_OFF_DIAGONAL = (np.array([0, 1, 2, 2]), np.array([1, 0, 0, 1]))
+
+
+def plausible_cameras(calibration: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], spec: InputSpec) -> bool:
+    """Every numeric check of :func:`prepare_camera` for all cameras at once, on stacked arrays.
+
+    ``calibration`` is (intrinsics (N, 3, 3), cam_to_ego (N, 4, 4), post_rot (N, 3, 3),
+    post_tran (N, 3)), float64. True only when each camera would pass its checks (entries
+    compared exactly, computed quantities with :data:`_INSIDE` to spare); False sends the
+    frame through the per-camera reference path, which names the first failure or,
+    for a value on a bound, accepts it.
+    """
+    r = spec.ranges
+    k, c2e, post_rot, post_tran = calibration
+    if not (np.all(np.isfinite(k)) and np.all(np.isfinite(c2e))):
+        return False
+    fx, fy, cx, cy = k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]
+    if not (np.all(fx > 0) and np.all(fy > 0)):
+        return False
+    if not (np.all(np.abs(fx) <= r.max_focal_px) and np.all(np.abs(fy) <= r.max_focal_px)):
+        return False
+    if not (np.all(np.abs(cx) <= r.max_abs_principal_px) and np.all(np.abs(cy) <= r.max_abs_principal_px)):
+        return False
+    if not (np.all(np.abs(k[:, _OFF_DIAGONAL[0], _OFF_DIAGONAL[1]]) <= 1e-6) and np.all(np.abs(k[:, 2, 2] - 1.0) <= 1e-6)):
+        return False
+    # cam_to_ego: position, then rigidity (resworld.geometry.check_rigid, tolerance 1e-3)
+    if not np.all(np.abs(c2e[:, :3, 3]) <= r.max_abs_camera_offset_m):
+        return False
+    tol = 1e-3 * (1.0 - 1e-6)
+    if not np.all(np.abs(c2e[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])) <= tol):
+        return False
+    rot = c2e[:, :3, :3]
+    if not np.all(np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)) <= tol):
+        return False
+    if not np.all(np.abs(np.linalg.det(rot) - 1.0) <= tol):
+        return False
+    # the image augmentation
+    if not np.all(np.abs(post_rot) <= r.max_abs_post_rot):
+        return False
+    if not _within(np.abs(np.linalg.det(post_rot)), r.min_abs_post_rot_det, r.max_abs_post_rot_det):
+        return False
+    if not np.all(np.abs(post_tran) <= r.max_abs_post_tran_px):
+        return False
+    # the camera on the model's input image (check_input_intrinsics)
+    aug = np.repeat(np.eye(3)[None], len(k), axis=0)
+    aug[:, :2, :2], aug[:, :2, 2] = post_rot[:, :2, :2], post_tran[:, :2]
+    seen = aug @ k
+    height, width = spec.image_hw
+    side = max(height, width)
+    focal = np.linalg.norm(seen[:, :2, :2], axis=1)  # (N, 2): per image axis
+    if not _within(focal, r.min_focal_per_side * side, r.max_focal_per_side * side):
+        return False
+    m = r.max_principal_margin
+    return _within(seen[:, 0, 2], -m * width, (1 + m) * width) and _within(seen[:, 1, 2], -m * height, (1 + m) * height)
 
 
 def check_frame(frame: FrameBase, spec: InputSpec, field: str) -> np.ndarray:
@@ -292,6 +370,7 @@ def frame_digest(frame: FrameBase) -> str:
     """A digest of everything a frame carries as sent (images as their bytes): equal for a re-send.
 
     Walks the model's fields, so a field added to the schema is covered without a change here.
+    The reference for :func:`fast_frame_digest`, which gives the same value.
     """
     h = hashlib.blake2b(digest_size=20)
 
@@ -318,26 +397,153 @@ def frame_digest(frame: FrameBase) -> str:
     return h.hexdigest()
 
 
+# the fields fast_frame_digest knows, in model order; a schema with others takes the generic walk
+_FRAME_FIELDS = ("timestamp", "command", "ego_to_global", "cameras", "ego_status", "can_bus_pose", "reset")
+_CAMERA_FIELDS = ("image", "pixels", "intrinsics", "cam_to_ego", "post_rot", "post_tran")
+_PIXELS_FIELDS = ("shape", "dtype", "data")
+_POSE_FIELDS = ("translation", "rotation")
+_NONE = repr(None).encode()
+
+
+def _content_fields(model: type[BaseModel]) -> tuple[str, ...]:
+    return tuple(n for n in model.model_fields if n not in NOT_CONTENT)
+
+
+def _fast_digest_applies(frame: FrameBase) -> bool:
+    return (
+        _content_fields(type(frame)) == _FRAME_FIELDS
+        and _content_fields(CameraInput) == _CAMERA_FIELDS
+        and _content_fields(RawPixels) == _PIXELS_FIELDS
+        and _content_fields(LoggedPose) == _POSE_FIELDS
+    )
+
+
+def fast_frame_digest(frame: FrameBase) -> str:
+    """:func:`frame_digest`'s value, fed from the known fields directly.
+
+    The generic walk converts every numeric list twice (``np.shape`` and ``np.asarray``)
+    and tests every element's type; the schema already fixed those shapes and types
+    (strict floats, fixed lengths), so one conversion per list gives the same bytes. A
+    frame model with fields other than the known ones takes the generic walk.
+    """
+    if not _fast_digest_applies(frame):
+        return frame_digest(frame)
+    h = hashlib.blake2b(digest_size=20)
+    update = h.update
+
+    def numbers(value: list | None) -> None:
+        # a fixed-shape list of floats (schema): what the walk's list branch feeds; None as its repr
+        if value is None:
+            update(_NONE)
+            return
+        a = np.asarray(value, dtype=np.float64)
+        update(repr(a.shape).encode())
+        update(a.tobytes())
+
+    def blob(value: bytes | None) -> None:
+        if value is None:
+            update(_NONE)
+            return
+        update(len(value).to_bytes(8, "little"))
+        update(value)
+
+    update(b"<timestamp>" + repr(frame.timestamp).encode())
+    update(b"<command>" + repr(frame.command).encode())
+    update(b"<ego_to_global>")
+    numbers(frame.ego_to_global)
+    update(b"<cameras>")
+    for key in sorted(frame.cameras):
+        cam = frame.cameras[key]
+        update(f"[{key}]".encode())
+        update(b"<image>")
+        blob(cam.image)
+        update(b"<pixels>")
+        if cam.pixels is None:
+            update(_NONE)
+        else:
+            update(b"<shape>")
+            numbers(cam.pixels.shape)
+            update(b"<dtype>" + repr(cam.pixels.dtype).encode())
+            update(b"<data>")
+            blob(cam.pixels.data)
+        for name in ("intrinsics", "cam_to_ego", "post_rot", "post_tran"):
+            update(f"<{name}>".encode())
+            numbers(getattr(cam, name))
+    update(b"<ego_status>")
+    numbers(frame.ego_status)
+    update(b"<can_bus_pose>")
+    if frame.can_bus_pose is None:
+        update(_NONE)
+    else:
+        update(b"<translation>")
+        numbers(frame.can_bus_pose.translation)
+        update(b"<rotation>")
+        numbers(frame.can_bus_pose.rotation)
+    update(b"<reset>" + repr(frame.reset).encode())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class PrepareOptions:
+    """Which implementation of each step :func:`prepare_frame` takes (the service's settings).
+
+    Each fast path gives what its reference gives, the same errors included; the
+    reference stays for ``resworld bench overhead`` to measure against and for the
+    tests that compare the two.
+
+    Args:
+        vectorised_checks: check the numbers of all cameras at once (:func:`plausible_cameras`),
+            the per-camera checks only for a frame that does not pass them.
+        fast_digest: :func:`fast_frame_digest` instead of the generic walk.
+    """
+
+    vectorised_checks: bool = True
+    fast_digest: bool = True
+
+
+def stacked_calibration(frame: FrameBase, spec: InputSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cameras' calibration stacked in the model's camera order, float64 (defaults filled in)."""
+    cams = [frame.cameras[name] for name in spec.cameras]
+    eye, zero = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [0.0, 0.0, 0.0]
+    return (
+        np.asarray([c.intrinsics for c in cams], dtype=np.float64),
+        np.asarray([c.cam_to_ego for c in cams], dtype=np.float64),
+        np.asarray([eye if c.post_rot is None else c.post_rot for c in cams], dtype=np.float64),
+        np.asarray([zero if c.post_tran is None else c.post_tran for c in cams], dtype=np.float64),
+    )
+
+
 def prepare_frame(
     frame: FrameBase,
     spec: InputSpec,
     field: str,
     map_cameras: Callable[[Callable[[str], tuple], Iterable[str]], Iterable[tuple]] = map,
+    options: PrepareOptions = PrepareOptions(),
 ) -> Prepared:
     """Validate and decode one frame; returns it, its decode time in ms and its digest.
 
     ``map_cameras`` maps the per-camera work over the model's camera names, in
     order (the service passes its decode pool's ``map`` to decode the cameras in
     parallel); an error is raised for the first camera in that order either way.
+    ``options`` picks the fast or the reference implementation of each step; both
+    give the same frame, digest and errors.
     """
     start = time.perf_counter()
     pose = check_frame(frame, spec, field)
+    calibration = stacked_calibration(frame, spec) if options.vectorised_checks else None
+    if calibration is not None and plausible_cameras(calibration, spec):
+        # only the images are left to check: decoded in camera order, the first bad one named
+        def image(name: str) -> np.ndarray:
+            return decode_camera(frame.cameras[name], spec, join(field, f"cameras.{name}"))
 
-    def camera(name: str) -> tuple:
-        return prepare_camera(frame.cameras[name], spec, join(field, f"cameras.{name}"))
+        images = np.stack(list(map_cameras(image, spec.cameras)))
+        intrinsics, cam_to_ego, post_rot, post_tran = calibration
+    else:
+        def camera(name: str) -> tuple:
+            return prepare_camera(frame.cameras[name], spec, join(field, f"cameras.{name}"))
 
-    per_cam = list(map_cameras(camera, spec.cameras))
-    images, intrinsics, cam_to_ego, post_rot, post_tran = (np.stack(parts) for parts in zip(*per_cam))
+        per_cam = list(map_cameras(camera, spec.cameras))
+        images, intrinsics, cam_to_ego, post_rot, post_tran = (np.stack(parts) for parts in zip(*per_cam))
     status = None if frame.ego_status is None else np.asarray(frame.ego_status, dtype=np.float64)
     can_pose, logged = pose, None
     if frame.can_bus_pose is not None:
@@ -354,4 +560,5 @@ def prepare_frame(
         ego_to_global=pose,
         can_bus_row=can_bus_row(can_pose, status, spec.can_bus_rotation, logged),
     )
-    return Prepared(out, (time.perf_counter() - start) * 1e3, frame_digest(frame))
+    digest = fast_frame_digest(frame) if options.fast_digest else frame_digest(frame)
+    return Prepared(out, (time.perf_counter() - start) * 1e3, digest)

@@ -44,7 +44,7 @@ def plan_router(settings: Settings, auth: list[Any]) -> APIRouter:
                     request, settings.max_body_bytes, ticket, body_deadline,
                     min_rate_bytes_s=settings.min_body_rate_bytes_s, grace_s=settings.body_rate_grace_s,
                 )
-                req = await parse_off_loop(plan_model, body, binary)
+                req = await parse_off_loop(plan_model, body, binary, settings.inline_parse_max_bytes_msgpack)
                 frames = [(f.session_id, f, f"frames[{i}]") for i, f in enumerate(req.frames)]
                 results = await service.plan(frames, req.all_modes, arrival, deadline)
                 return encode(PlanResponse(results=results), wants_msgpack(request, binary))

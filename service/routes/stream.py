@@ -100,7 +100,7 @@ async def _stream(websocket: WebSocket, session_id: str, key: str | None, max_by
             if len(data) > max_bytes:
                 raise PayloadTooLarge(f"message of {len(data)} bytes; the limit is {max_bytes}")
             with service.gate.admit(len(data)):
-                frame = await parse_off_loop(StreamFrame, data, binary)
+                frame = await parse_off_loop(StreamFrame, data, binary, service.settings.inline_parse_max_bytes_msgpack)
                 if frame.session_id is not None and frame.session_id != session_id:
                     raise InvalidInput(
                         f"session_id {frame.session_id!r} differs from the stream's {session_id!r}", "session_id", code="session_mismatch"

@@ -613,8 +613,11 @@ def test_replay_survives_the_request_encoding(warp_model, client_factory):
 
 @pytest.fixture
 def deadline_client(warp_model, client_factory):
-    """A ready client; each test below gives a request 0.3 s (``_short_deadline``) and holds one wait past it."""
-    return client_factory(warp_model.model_dir, max_batch_size=2)
+    """A ready client; each test below gives a request 0.3 s (``_short_deadline``) and holds one wait past it.
+
+    Decoding goes to the decode pool (``inline_decode_max_pixels=0``): that is the wait the
+    decode-deadline test holds; a request decoded inline on the event loop has none."""
+    return client_factory(warp_model.model_dir, max_batch_size=2, inline_decode_max_pixels=0)
 
 
 def _short_deadline(client, monkeypatch) -> None:
