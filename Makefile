@@ -151,3 +151,45 @@ $(ABL_DATA)/index.json:
 ablation-gpu-device:
 	@$(ABL_PYTHON) -c 'import sys, model.train as t; t.resolve_device(sys.argv[1])' $(ABL_DEVICE) 2>/dev/null || \
 	  { echo "ablation-gpu: device $(ABL_DEVICE) is not available to $(ABL_PYTHON) (no GPU, or no CUDA build of torch)" >&2; exit 2; }
+
+# The drive loop's latency against nuPlan's 1 s budget: tiny at 1, 4 and 16 episodes at once, official fp32 and int8
+# on this CPU, on servers it starts (about 5 minutes on a quiet 2-core machine; the official export and its int8
+# copy are made once, in artifacts/bench): the "drive-loop" section of docs/BENCHMARKS.md + docs/drive-loop.json.
+.PHONY: bench-drive
+bench-drive: venv
+	$(VENV)/bin/resworld bench drive-loop --model-dir $(MODEL_DIR) --write-docs
+
+# onnxruntime's CUDA and TensorRT providers (IO binding, history on the device) against PyTorch eager and
+# torch.compile on one NVIDIA GPU, tiny and official: docs/BENCHMARKS-GPU.md + docs/benchmarks-gpu.json.
+# Runs in a virtual environment of its own, GPU_VENV: torch==2.13.0 from the package registry (the CUDA build on
+# Linux), onnxruntime-gpu in place of onnxruntime, TensorRT's wheel; the host's .venv (CPU torch) is left alone.
+# Sized to end within about 8 minutes on one H100 with the venv to make (docs/BENCHMARKS-GPU.md has the estimate
+# and how it is made up); measurements not started after GPU_BUDGET_S are skipped and marked so.
+# A check of the code on any machine: $(VENV)/bin/resworld bench gpu --dry-run --configs tiny --json /tmp/gpu.json
+GPU_VENV ?= .venv-gpu
+GPU_PY := $(GPU_VENV)/bin/python
+GPU_TORCH ?= torch==2.13.0
+GPU_ORT ?= onnxruntime-gpu
+GPU_TENSORRT ?= tensorrt-cu13
+GPU_BUDGET_S ?= 330
+.PHONY: bench-gpu bench-gpu-venv bench-gpu-device
+bench-gpu: bench-gpu-device bench-gpu-venv
+	PYTHONUNBUFFERED=1 $(GPU_VENV)/bin/resworld bench gpu --budget-s $(GPU_BUDGET_S) --write-docs
+
+bench-gpu-venv: $(GPU_VENV)/.installed
+
+# onnxruntime (a dependency of the serve extra) and onnxruntime-gpu ship the same module: the GPU one goes in last.
+$(GPU_VENV)/.installed: pyproject.toml
+	test -x $(GPU_PY) || $(PYTHON) -m venv $(GPU_VENV)
+	$(GPU_PY) -m pip install -q --disable-pip-version-check $(GPU_TORCH)
+	$(GPU_PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
+	$(GPU_PY) -m pip uninstall -q -y onnxruntime
+	$(GPU_PY) -m pip install -q --disable-pip-version-check $(GPU_ORT) $(GPU_TENSORRT)
+	@$(GPU_PY) -c 'import sys, torch; sys.exit(0 if torch.version.cuda else 1)' || \
+	  { echo "bench-gpu: $(GPU_TORCH) installed without CUDA (a CPU build); give GPU_TORCH a CUDA build" >&2; exit 2; }
+	touch $@
+
+# Refuses at once, before anything is installed, when there is no NVIDIA GPU.
+bench-gpu-device:
+	@command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1 || \
+	  { echo "bench-gpu: no NVIDIA GPU here (nvidia-smi is missing or lists no device)" >&2; exit 2; }

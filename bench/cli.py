@@ -5,6 +5,9 @@
     resworld bench soak ...                  # the soak and overload run: docs/SOAK.md (bench/soak.py)
     resworld bench fleet ...                 # the store, failover and replica runs: docs/FLEET.md (bench/fleet.py)
     resworld bench chaos ...                 # every failure case on a real fleet: docs/FLEET.md "Chaos" (bench/chaos.py)
+    resworld bench drive-loop ...            # the drive loop against the 1 s budget: docs/BENCHMARKS.md "drive-loop" (bench/drive_loop.py)
+    resworld bench overhead ...              # the request path step by step: docs/BENCHMARKS.md "overhead" (bench/overhead.py)
+    resworld bench gpu ...                   # CUDA and TensorRT providers vs PyTorch on a GPU: docs/BENCHMARKS-GPU.md (bench/gpu.py)
 
 Only ``--write-docs`` writes the committed pages in docs/, and a smoke run may not
 (its numbers are not measurements); any other run writes its Markdown beside its
@@ -39,6 +42,10 @@ RUNS: dict[str, tuple[str, str]] = {
     "soak": ("bench.soak", "closed-loop soak, then open-loop overload, on a server it starts: docs/SOAK.md + docs/soak.json"),
     "fleet": ("bench.fleet", "store write-through, failover and one vs two replicas: docs/FLEET.md + docs/fleet.json"),
     "chaos": ("bench.chaos", "every failure case on a real fleet while sessions stream: docs/FLEET.md (Chaos) + docs/chaos.json"),
+    "drive-loop": ("bench.drive_loop", "the drive loop's planner calls against the 1 s budget: docs/BENCHMARKS.md (drive-loop) + docs/drive-loop.json"),
+    "overhead": ("bench.overhead", "the service's own cost per request, one server per request-path step, side by side: "
+                 "docs/BENCHMARKS.md (overhead) + docs/overhead.json"),
+    "gpu": ("bench.gpu", "onnxruntime CUDA/TensorRT vs PyTorch eager/compile on one GPU: docs/BENCHMARKS-GPU.md + docs/benchmarks-gpu.json"),
 }
 
 
@@ -132,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
 
         return int(importlib.import_module(RUNS[args.run][0]).run_command(args))
     from bench.machine import default_threads
-    from bench.report import markdown
+    from bench.report import markdown, owned_sections, with_owned_sections
     from bench.suite import BenchOptions, run_suite
 
     try:
@@ -157,7 +164,9 @@ def run(args: argparse.Namespace) -> int:
         for path in (json_path, markdown_path):
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
-        Path(markdown_path).write_text(markdown(doc, command))
+        # the sections other runs wrote into the page stay, at the end
+        old = Path(markdown_path).read_text() if Path(markdown_path).is_file() else ""
+        Path(markdown_path).write_text(with_owned_sections(markdown(doc, command), owned_sections(old)))
 
     doc, _ = run_suite(options, log, on_section=write)  # written after every section, then once complete
     write(doc)

@@ -8,6 +8,7 @@ per section (each section module renders its own tables).
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 from typing import Any
 
 # ratio key -> (comparison, threshold, what DESIGN section 4 asks)
@@ -313,6 +314,55 @@ SOAK_LINK = ("Soak (16 sessions for 10 minutes: p50/p99 over time, server RSS sl
              "(4x capacity: 200 / 503 + Retry-After / timeouts): [SOAK.md](SOAK.md), written by `make soak`. "
              "The history store's write-through cost, failover and one replica against two: [FLEET.md](FLEET.md), "
              "written by `make bench-fleet`.")
+
+
+# Sections of docs/BENCHMARKS.md written by runs of their own (``resworld bench <run>``), each between
+# ``<!-- run: NAME -->`` and ``<!-- end run: NAME -->``: a full suite run keeps them, a run replaces only its own.
+OWNED_BEGIN, OWNED_END = "<!-- run: {name} -->", "<!-- end run: {name} -->"
+
+
+def _owned_spans(text: str) -> dict[str, tuple[int, int]]:
+    """Where each owned section is: (start of its begin marker, end of its end marker), in page order."""
+    spans: dict[str, tuple[int, int]] = {}
+    at = 0
+    prefix = OWNED_BEGIN.split("{name}")[0]
+    while (start := text.find(prefix, at)) >= 0:
+        name = text[start + len(prefix):text.index(" -->", start)]
+        end_marker = OWNED_END.format(name=name)
+        end = text.find(end_marker, start)
+        if end < 0:
+            raise ValueError(f"owned section {name!r} has no end marker {end_marker!r}")
+        spans[name] = (start, end + len(end_marker))
+        at = end + len(end_marker)
+    return spans
+
+
+def owned_sections(text: str) -> dict[str, str]:
+    """Every owned section of a page, by name, in page order: its Markdown without the markers."""
+    out = {}
+    for name, (start, end) in _owned_spans(text).items():
+        out[name] = text[start + len(OWNED_BEGIN.format(name=name)):end - len(OWNED_END.format(name=name))].strip()
+    return out
+
+
+def with_owned_sections(page: str, sections: dict[str, str]) -> str:
+    """``page`` with ``sections`` (name -> the section's Markdown, no markers) in place of its own copies.
+
+    A section the page has is replaced where it stands; a new one is appended at the end.
+    """
+    for name, body in sections.items():
+        block = f"{OWNED_BEGIN.format(name=name)}\n{body.strip()}\n{OWNED_END.format(name=name)}"
+        span = _owned_spans(page).get(name)
+        page = page[:span[0]] + block + page[span[1]:] if span else page.rstrip() + "\n\n" + block + "\n"
+    return page
+
+
+def write_owned_section(path: str | Path, name: str, body: str) -> None:
+    """Write one run's section into the page at ``path`` (created if missing), the rest unchanged."""
+    path = Path(path)
+    page = path.read_text() if path.is_file() else "# Benchmarks\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(with_owned_sections(page, {name: body}))
 
 
 def markdown(doc: dict[str, Any], command: str) -> str:

@@ -208,9 +208,11 @@ def markdown_overhead(result: dict[str, Any]) -> list[str]:
             f"| {fmt(r['server_other_ms'])} | {fmt(r['client_minus_server_ms'])} | **{fmt(r['overhead_pct'], '.1f')}** "
             f"| {fmt(r['server_overhead_pct'], '.1f')} |"
         )
-    lines += ["", "Decode (validation plus JPEG decoding, cameras in parallel on the decode pool) counts inside the server "
-              "total; the batching wait is the engine's `max_queue_delay_ms` window. An HTTP round trip alone "
-              f"(`GET /healthz`) takes {fmt(result.get('http_floor_ms'))} ms."]
+    lines += ["", "Decode (validation plus JPEG decoding: on the event loop for a tiny request, cameras in parallel on the "
+              "decode pool for an official one, `inline_decode_max_pixels`) counts inside the server total; the batching "
+              "wait is the engine's `max_queue_delay_ms` window. An HTTP round trip alone "
+              f"(`GET /healthz`) takes {fmt(result.get('http_floor_ms'))} ms. What each fast path of the request path "
+              "changes, step by step and side by side: `resworld bench overhead` (its section below)."]
     heads = result.get("headlines") or {"tiny": result["headline"]}
     tiny = heads.get("tiny")
     if tiny and tiny.get("overhead_ms") is not None:

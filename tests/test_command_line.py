@@ -120,10 +120,11 @@ def test_the_shared_concepts_are_spelled_where_they_are_used():
 
     assert takers("--frame-rate-hz", ("synth", "demo", "loadtest")) == {"resworld synth", "resworld demo", "resworld loadtest"}
     assert takers("--nuscenes-version", ("eval", "replay-nuscenes")) == {"resworld eval", "resworld replay-nuscenes"}
-    assert takers("--checkpoint", ("export", "eval", "demo", "bench")) == {"resworld export", "resworld eval", "resworld demo", "resworld bench"}
+    assert takers("--checkpoint", ("export", "eval", "demo", "bench")) == {"resworld export", "resworld eval", "resworld demo", "resworld bench",
+                                                                           "resworld bench gpu"}
     assert takers("--model-dir", ("serve", "fleet", "eval", "quantize", "demo", "bench")) == {
         "resworld serve", "resworld fleet", "resworld eval", "resworld quantize", "resworld demo", "resworld bench soak",
-        "resworld bench fleet", "resworld bench chaos",
+        "resworld bench fleet", "resworld bench chaos", "resworld bench drive-loop", "resworld bench overhead",
     }  # fmt: skip
 
 

@@ -238,3 +238,19 @@ def test_foreign_cpu_share_subtracts_the_run_itself():
     assert foreign_cpu_share(None, (1.0, 1.0), 1.0, 2) is None
     reading = cpu_seconds()
     assert reading is not None and reading[0] > 0 and reading[1] > 0
+
+
+def test_a_full_run_keeps_the_sections_other_runs_wrote(tmp_path):
+    """A run of its own writes only its section of docs/BENCHMARKS.md; regenerating the page keeps it."""
+    from bench.report import owned_sections, with_owned_sections, write_owned_section
+
+    page = tmp_path / "BENCHMARKS.md"
+    write_owned_section(page, "drive-loop", "## Drive loop\n\n| a |\n|---|\n| 1 |")
+    write_owned_section(page, "overhead", "## Overhead\n\nfirst")
+    write_owned_section(page, "overhead", "## Overhead\n\nsecond")
+    sections = owned_sections(page.read_text())
+    assert list(sections) == ["drive-loop", "overhead"] and sections["overhead"] == "## Overhead\n\nsecond"
+    regenerated = with_owned_sections("# Benchmarks\n\n## Machine\n", sections)
+    assert regenerated.startswith("# Benchmarks\n\n## Machine\n") and owned_sections(regenerated) == sections
+    with pytest.raises(ValueError, match="no end marker"):
+        owned_sections("<!-- run: x -->\nbroken")

@@ -1,0 +1,540 @@
+"""``resworld bench overhead``: the service's own cost per request, step by step, side by side.
+
+    resworld bench overhead --write-docs                    # docs/BENCHMARKS.md (section "overhead") + docs/overhead.json
+    resworld bench overhead --smoke --json /tmp/o.json      # a check of the code: /tmp/o.json + /tmp/o.md
+
+DESIGN section 4 wants the service overhead (HTTP, decode, state, serialisation) at
+most 10 % of the tiny model time at concurrency 1. Each optimisation of the request
+path is a ``Settings`` field (``service/settings.py``, "the request path's fast
+implementations"); this run starts one ``resworld serve`` per cumulative step, the
+first with every fast path off (the reference path), the last with the shipped
+defaults, and streams the same rendered frames to each, one request at a time, in
+alternating rounds (forward on even rounds, backward on odd ones), so that a burst of
+load on a shared machine lands on every step alike.
+
+Per request: the client's latency (body pre-encoded; send until the reply's last
+byte, httpx on a kept-alive connection), the server's ``total_ms`` (arrival to
+result) and model time (image + bev + head). Overhead = client - model; overhead %
+= overhead / model. Per round and step also the server's CPU time per request (all
+its threads, model included), which a busy machine does not inflate the way it does
+wall time. Each round gives one median per step; the 95 % intervals resample whole
+rounds (``bench.timing.bootstrap_ci``), and a step's change against the one before is
+the paired per-round difference: an interval that holds 0 is "within noise".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import httpx
+import numpy as np
+
+from bench.timing import bootstrap_ci
+
+DOCS_MARKDOWN = Path("docs/BENCHMARKS.md")
+DOCS_JSON = Path("docs/overhead.json")
+SECTION = "overhead"
+TARGET_PCT = 10.0  # DESIGN section 4: service overhead <= 10 % of tiny model time
+
+
+@dataclass(frozen=True)
+class Step:
+    """One cumulative step: the settings it changes on top of the step before."""
+
+    key: str
+    label: str
+    settings: dict[str, Any]
+
+
+# each step switches one more fast path on; the last one is the shipped defaults (service/settings.py)
+REFERENCE = {"vectorised_checks": False, "fast_digest": False, "inline_decode_max_pixels": 0, "inline_parse_max_bytes_msgpack": 256 * 1024}
+STEPS: tuple[Step, ...] = (
+    Step("reference", "reference path (per-camera checks, generic digest, decode pool, msgpack over 256 KiB parsed off the loop)", {}),
+    Step("vectorised_checks", "+ vectorised camera checks", {"vectorised_checks": True}),
+    Step("fast_digest", "+ direct replay digest", {"fast_digest": True}),
+    Step("inline_decode", "+ decode on the event loop (no thread hops)", {"inline_decode_max_pixels": 600_000}),
+    Step("inline_parse", "+ msgpack up to 4 MiB parsed on the loop (= shipped defaults)", {"inline_parse_max_bytes_msgpack": 4 * 1024 * 1024}),
+)
+IMAGE_FORMATS = {"jpeg": "msgpack, binary JPEG", "raw": "msgpack, raw pixels"}
+
+
+def step_settings(upto: int) -> dict[str, Any]:
+    """The service settings of step ``upto`` (index into :data:`STEPS`): the reference plus every change up to it."""
+    out = dict(REFERENCE)
+    for step in STEPS[: upto + 1]:
+        out.update(step.settings)
+    return out
+
+
+@dataclass(frozen=True)
+class OverheadConfig:
+    """One run. ``frames`` requests per step, format and round are timed after one untimed frame
+    (the session's first: each round streams into a new session)."""
+
+    model_dir: Path = Path("weights/tiny-export")
+    rounds: int = 16
+    frames: int = 16
+    floor_requests: int = 10  # GET /healthz per step and round: the HTTP round trip alone
+    threads: int = 0  # onnxruntime intra-op threads of every server (0: its default)
+    steps: tuple[str, ...] = tuple(s.key for s in STEPS)
+    image_formats: tuple[str, ...] = tuple(IMAGE_FORMATS)
+    smoke: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.rounds < 1 or self.frames < 1 or self.floor_requests < 1:
+            problems.append("rounds, frames and floor_requests must be >= 1")
+        if self.threads < 0:
+            problems.append("threads must be >= 0")
+        known = [s.key for s in STEPS]
+        unknown = [s for s in self.steps if s not in known]
+        if unknown or not self.steps:
+            problems.append(f"steps: unknown {unknown or 'none given'}; choose from {', '.join(known)}")
+        elif list(self.steps) != sorted(self.steps, key=known.index) or len(set(self.steps)) != len(self.steps):
+            problems.append(f"steps must be given once each, in the order {', '.join(known)}")
+        bad = [f for f in self.image_formats if f not in IMAGE_FORMATS]
+        if bad or not self.image_formats:
+            problems.append(f"image formats: unknown {bad or 'none given'}; choose from {', '.join(IMAGE_FORMATS)}")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+
+# --------------------------------------------------------------------------- measuring
+
+
+def _frames(model_dir: Path, count: int, seed: int) -> list[Any]:
+    from resworld_data.world import RenderConfig, Scene
+    from resworld_data.world.config import KEYFRAME_INTERVAL_S
+    from resworld_runtime.manifest import Manifest
+
+    m = Manifest.load(model_dir, verify=False)
+    scene = Scene.generate((seed, 100), duration_s=(count - 1) * KEYFRAME_INTERVAL_S + 1e-6)
+    return list(scene.frames("keyframe", RenderConfig(height=m.image_height, width=m.image_width)))[:count]
+
+
+def _bodies(frames: list[Any], session_id: str, image_format: str) -> list[bytes]:
+    from clients.sdk import PlanRequest, encode, frame_from_world
+
+    return [encode(PlanRequest(frames=[frame_from_world(f, session_id=session_id, image_format=image_format)]), "msgpack") for f in frames]
+
+
+def _stream(client: httpx.Client, bodies: list[bytes]) -> list[dict[str, float]]:
+    """One request at a time; per request the client latency and the server's own split."""
+    from clients.sdk.wire import decode
+    from service.schemas import PlanResponse
+
+    headers = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
+    rows = []
+    for body in bodies:
+        start = time.perf_counter()
+        response = client.post("/v1/plan", content=body, headers=headers)
+        data = response.content
+        client_ms = (time.perf_counter() - start) * 1e3
+        if response.status_code != 200:
+            raise RuntimeError(f"plan failed: {response.status_code} {data[:300]!r}")
+        t = decode(data, PlanResponse, True).results[0].timing
+        rows.append({"client_ms": client_ms, "total_ms": t.total_ms, "model_ms": t.image_ms + t.bev_ms + t.head_ms,
+                     "decode_ms": t.decode_ms, "queue_ms": t.queue_ms, "body_bytes": len(body), "reply_bytes": len(data)})
+    return rows
+
+
+def _floor(client: httpx.Client, n: int) -> float:
+    samples = []
+    for _ in range(n):
+        start = time.perf_counter()
+        client.get("/healthz").raise_for_status()
+        samples.append((time.perf_counter() - start) * 1e3)
+    return float(np.median(samples))
+
+
+def cpu_ns(pid: int) -> int:
+    """CPU time of every thread of process ``pid`` so far, ns (``/proc/PID/task/*/schedstat``).
+
+    Unlike wall time it does not grow while the process waits for a core, so on a busy
+    machine the change of a step shows in it when its latency is lost in the spread.
+    """
+    total = 0
+    for stat in Path(f"/proc/{pid}/task").glob("*/schedstat"):
+        try:
+            total += int(stat.read_text().split()[0])
+        except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
+            continue
+    return total
+
+
+def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Start one server per step, stream the rounds, return the JSON-ready result."""
+    from bench.server import ServerProcess
+
+    if not (cfg.model_dir / "manifest.json").is_file():
+        raise FileNotFoundError(f"{cfg.model_dir / 'manifest.json'} not found: export a model there first (`make ship-export`)")
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    index = {s.key: i for i, s in enumerate(STEPS)}
+    steps = [STEPS[index[k]] for k in cfg.steps]
+    log(f"overhead: rendering {cfg.frames + 1} frames")
+    frames = _frames(cfg.model_dir, cfg.frames + 1, cfg.seed)
+    # samples[(step, format)][round] = per-request rows of that round
+    samples: dict[tuple[str, str], list[list[dict[str, float]]]] = {(s.key, f): [] for s in steps for f in cfg.image_formats}
+    floors: dict[str, list[float]] = {s.key: [] for s in steps}
+    cpu: dict[tuple[str, str], list[float]] = {key: [] for key in samples}  # server CPU ms per request, per round
+    with ExitStack() as stack:
+        clients, pids = {}, {}
+        for step in steps:
+            settings = {"RESWORLD_INTRA_OP_THREADS": str(cfg.threads)}
+            settings.update({f"RESWORLD_{k.upper()}": str(v).lower() if isinstance(v, bool) else str(v)
+                             for k, v in step_settings(index[step.key]).items()})
+            log(f"overhead: starting the server of step {step.key}")
+            server = stack.enter_context(ServerProcess(cfg.model_dir, settings))
+            client = stack.enter_context(httpx.Client(base_url=server.url, timeout=120.0))
+            _stream(client, _bodies(frames[:2], f"warm-{step.key}", "jpeg"))  # first-call allocations, excluded
+            client.get("/healthz").raise_for_status()
+            clients[step.key], pids[step.key] = client, server.pid
+        for r in range(cfg.rounds):
+            order = steps if r % 2 == 0 else steps[::-1]
+            log(f"overhead: round {r + 1}/{cfg.rounds} ({' -> '.join(s.key for s in order)})")
+            for step in order:
+                client = clients[step.key]
+                for image_format in cfg.image_formats:
+                    bodies = _bodies(frames, f"r{r}-{step.key}-{image_format}", image_format)
+                    before = cpu_ns(pids[step.key])
+                    rows = _stream(client, bodies)
+                    cpu[(step.key, image_format)].append((cpu_ns(pids[step.key]) - before) / 1e6 / len(rows))
+                    samples[(step.key, image_format)].append(rows[1:])  # the session's first frame excluded
+                floors[step.key].append(_floor(client, cfg.floor_requests))
+    rows = [_row(step, f, samples[(step.key, f)], floors[step.key], cpu[(step.key, f)]) for f in cfg.image_formats for step in steps]
+    return {
+        "generated_at": started,
+        "duration_s": time.perf_counter() - t0,
+        "smoke": cfg.smoke,
+        "config": {k: (str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "steps": [{"key": s.key, "label": s.label, "settings": step_settings(index[s.key])} for s in steps],
+        "rows": rows,
+        "deltas": _deltas(rows),
+        "target": _target(rows),
+    }
+
+
+def _med(values) -> float:
+    return float(np.median(np.asarray(values, dtype=np.float64)))
+
+
+def _ci(per_round: np.ndarray) -> list[float] | None:
+    ci = bootstrap_ci(lambda r: np.median(r, axis=1), per_round)
+    return None if ci is None else [ci[0], ci[1]]
+
+
+def _row(
+    step: Step, image_format: str, rounds: list[list[dict[str, float]]], floors: list[float], cpu_ms: list[float] | None = None
+) -> dict[str, Any]:
+    """One step and image format: medians over every request, per-round medians for the intervals.
+
+    ``cpu_ms``: the server's CPU time per request, one value per round (model included).
+    """
+    every = [q for rows in rounds for q in rows]
+
+    def col(name: str, rows=every) -> np.ndarray:
+        return np.array([q[name] for q in rows], dtype=np.float64)
+
+    client, total, model, decode, queue = (col(n) for n in ("client_ms", "total_ms", "model_ms", "decode_ms", "queue_ms"))
+    per_round_ms = np.array([_med(col("client_ms", rows) - col("model_ms", rows)) for rows in rounds])
+    per_round_pct = np.array([_med(100.0 * (col("client_ms", rows) - col("model_ms", rows)) / col("model_ms", rows)) for rows in rounds])
+    return {
+        "step": step.key,
+        "label": step.label,
+        "image_format": image_format,
+        "encoding": IMAGE_FORMATS[image_format],
+        "rounds": len(rounds),
+        "requests": len(every),
+        "client_ms": _med(client),
+        "server_total_ms": _med(total),
+        "model_ms": _med(model),
+        "decode_ms": _med(decode),
+        "queue_ms": _med(queue),
+        "server_other_ms": _med(total - model - decode - queue),
+        "client_minus_server_ms": _med(client - total),
+        "overhead_ms": _med(per_round_ms),
+        "overhead_ms_ci": _ci(per_round_ms),
+        "overhead_pct": _med(per_round_pct),
+        "overhead_pct_ci": _ci(per_round_pct),
+        "overhead_ms_per_round": per_round_ms.tolist(),
+        "http_floor_ms": _med(floors),
+        "server_cpu_ms": _med(cpu_ms) if cpu_ms else None,
+        "server_cpu_ms_ci": _ci(np.asarray(cpu_ms)) if cpu_ms else None,
+        "server_cpu_ms_per_round": list(cpu_ms or []),
+        "body_bytes": _med(col("body_bytes")),
+        "reply_bytes": _med(col("reply_bytes")),
+    }
+
+
+def verdict(ci: list[float] | None, better_below: float = 0.0) -> str | None:
+    """``lower`` or ``higher`` when the whole interval is on one side of ``better_below``, else ``within noise``."""
+    if ci is None:
+        return None
+    if ci[1] < better_below:
+        return "lower"
+    if ci[0] > better_below:
+        return "higher"
+    return "within noise"
+
+
+def _paired(before: dict[str, Any], after: dict[str, Any], key: str) -> tuple[float | None, list[float] | None]:
+    """Median and interval of the per-round difference ``after - before`` of ``key`` (rounds paired)."""
+    a, b = after[f"{key}_per_round"], before[f"{key}_per_round"]
+    n = min(len(a), len(b))
+    if n == 0:
+        return None, None
+    diff = np.array(a[:n]) - np.array(b[:n])
+    return _med(diff), _ci(diff)
+
+
+def _deltas(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each step against the one before it (same image format), and the last against the first: the paired
+    per-round change of overhead ms (wall clock) and of the server's CPU ms per request."""
+    out = []
+    for image_format in dict.fromkeys(r["image_format"] for r in rows):
+        mine = [r for r in rows if r["image_format"] == image_format]
+        pairs = list(zip(mine, mine[1:])) + ([(mine[0], mine[-1])] if len(mine) > 1 else [])
+        for before, after in pairs:
+            delta, ci = _paired(before, after, "overhead_ms")
+            cpu_delta, cpu_ci = _paired(before, after, "server_cpu_ms")
+            out.append({"step": after["step"], "vs": before["step"], "image_format": image_format, "delta_ms": delta,
+                        "delta_ms_ci": ci, "verdict": verdict(ci), "cpu_delta_ms": cpu_delta, "cpu_delta_ms_ci": cpu_ci,
+                        "cpu_verdict": verdict(cpu_ci)})
+    return out
+
+
+def _target(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The DESIGN target on the last step measured with JPEG (the shipped defaults when every step ran)."""
+    jpeg = [r for r in rows if r["image_format"] == "jpeg"] or rows
+    last = jpeg[-1]
+    ci = last["overhead_pct_ci"]
+    result = {"lower": "pass", "higher": "fail", "within noise": "within noise", None: None}[verdict(ci, TARGET_PCT)]
+    return {"step": last["step"], "image_format": last["image_format"], "value_pct": last["overhead_pct"], "ci95": ci,
+            "target": f"<= {TARGET_PCT:g} %", "verdict": result}
+
+
+# --------------------------------------------------------------------------- the page
+
+
+def _f(x: float | None, spec: str = ".2f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _interval(ci: list[float] | None, spec: str = ".2f") -> str:
+    return "-" if not ci else f"[{ci[0]:{spec}}, {ci[1]:{spec}}]"
+
+
+# what each step changes in the request path (service/validation.py, service/planner.py, service/body.py)
+STEP_NOTES = {
+    "vectorised_checks": "the numeric checks of the six cameras (intrinsics layout and ranges, rigid `cam_to_ego`, "
+    "augmentation ranges and determinant, the camera on the input image) run once on stacked arrays instead of some "
+    "twenty small numpy calls per camera; a frame that fails them runs the per-camera checks, which name the first error "
+    "exactly as before (`service.validation.plausible_cameras`)",
+    "fast_digest": "the replay digest (a re-sent frame is answered from the replay window) is fed from the known fields, "
+    "one array conversion per list instead of the generic walk's two plus a type test per element; the same bytes reach "
+    "the hash, so the digest is equal (`service.validation.fast_frame_digest`)",
+    "inline_decode": "a request of at most `inline_decode_max_pixels` (every tiny request of up to 4 frames) is validated "
+    "and decoded on the event loop: before, the loop handed the request to a worker thread (`asyncio.to_thread`), which "
+    "fanned the six cameras out to the decode pool and waited; each hand-over wakes a thread, which costs most on a busy "
+    "machine. Larger requests (every official frame) still decode their cameras in parallel on the pool",
+    "inline_parse": "msgpack bodies up to `inline_parse_max_bytes_msgpack` are parsed on the loop (binary images are a "
+    "copy, not a decode); it changes only bodies over 256 KiB, here the raw-pixel ones (430 KiB)",
+}
+
+
+def markdown(doc: dict[str, Any], command: str) -> str:
+    """The ``overhead`` section of docs/BENCHMARKS.md."""
+    cfg = doc["config"]
+    lines = [
+        "## Service overhead, step by step (`resworld bench overhead`)",
+        "",
+        f"Generated by `{command}` on {doc['generated_at']} in {doc['duration_s']:.0f} s ({doc['machine']['cpus']} CPUs, "
+        f"{doc['machine']['platform']}); the numbers are also in `{doc.get('json_path') or 'the JSON'}`. One `resworld serve` "
+        f"per step (onnxruntime intra-op threads {cfg['threads']}, 0 = default), each with one more fast path of the request path on "
+        "(`service/settings.py`); one session at a time streams a rendered scene at 2 Hz, one request at a time, "
+        f"{cfg['frames']} timed frames per step, image format and round (the session's first frame excluded), {cfg['rounds']} "
+        "rounds alternating the order of the steps. Medians of per-request values, ms; overhead = client latency - model "
+        "(image + bev + head), overhead % = overhead / model; intervals: 95 % bootstrap over rounds.",
+        "",
+    ]
+    if doc.get("smoke"):
+        lines += ["> **Smoke run**: a check of the benchmark code; its numbers are not measurements.", ""]
+    lines += [
+        "| step | encoding | client ms | server total | model | decode | batching wait | other server | client extra "
+        "| overhead ms [95 %] | **overhead %** [95 %] | HTTP floor | server CPU ms [95 %] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        lines.append(
+            f"| {r['label']} | {r['encoding']} | {_f(r['client_ms'])} | {_f(r['server_total_ms'])} | {_f(r['model_ms'])} "
+            f"| {_f(r['decode_ms'])} | {_f(r['queue_ms'])} | {_f(r['server_other_ms'])} | {_f(r['client_minus_server_ms'])} "
+            f"| {_f(r['overhead_ms'])} {_interval(r['overhead_ms_ci'])} | **{_f(r['overhead_pct'], '.1f')}** "
+            f"{_interval(r['overhead_pct_ci'], '.1f')} | {_f(r['http_floor_ms'])} "
+            f"| {_f(r.get('server_cpu_ms'))} {_interval(r.get('server_cpu_ms_ci'))} |"
+        )
+    labels = {s["key"]: s["label"] for s in doc["steps"]}
+    lines += ["", "Server CPU ms = CPU time of all the server's threads per request (`/proc/PID/task/*/schedstat`), model "
+              "included: the model's share is the same in every step, so its change is the service's, and unlike wall "
+              "time it does not grow while the server waits for a core.", "",
+              "Each step against the one before (and the last against the reference): the paired per-round change of "
+              "overhead ms (wall clock) and of server CPU ms; an interval that holds 0 is within noise:", "",
+              "| step | vs | encoding | overhead change ms [95 %] | verdict | server CPU change ms [95 %] | verdict |",
+              "|---|---|---|---|---|---|---|"]
+    for d in doc["deltas"]:
+        lines.append(f"| {d['step']} | {d['vs']} | {IMAGE_FORMATS[d['image_format']]} | {_f(d['delta_ms'], '+.2f')} "
+                     f"{_interval(d['delta_ms_ci'])} | {d['verdict'] or '-'} | {_f(d.get('cpu_delta_ms'), '+.2f')} "
+                     f"{_interval(d.get('cpu_delta_ms_ci'))} | {d.get('cpu_verdict') or '-'} |")
+    t = doc["target"]
+    shown = {"pass": "pass", "fail": "**fail**", "within noise": "within noise", None: "-"}[t["verdict"]]
+    lines += ["", f"Target (DESIGN section 4, service overhead {t['target']} of tiny model time at concurrency 1), step "
+              f"`{t['step']}`, {IMAGE_FORMATS[t['image_format']]}: {_f(t['value_pct'], '.1f')} % "
+              f"{_interval(t['ci95'], '.1f')}: {shown}. The overhead is close to a fixed cost per request, so the share "
+              "depends on how fast the model runs on the machine: the same code is a smaller share where the model is slower.",
+              "", "What each step changes:", ""]
+    for key, note in STEP_NOTES.items():
+        if key in labels:
+            lines.append(f"- `{key}` ({labels[key]}): {note}.")
+    lines += ["", PROFILE_NOTE]
+    return "\n".join(lines) + "\n"
+
+
+# a profile of the reference path under this run's request loop; see docs/architecture.md, "Request path"
+PROFILE_NOTE = (
+    "Where the time went (tiny, msgpack + JPEG, one request at a time, on the 2-core machine while a training job ran, "
+    "so the shares matter more than the milliseconds). The reference path under `py-spy record --threads --idle` "
+    "(12 s on the server): the engine thread busy 81 % of wall time (onnxruntime 77 %), the event loop 7.6 % (the "
+    "whole ASGI app 5.3 %, of it the plan route 2.5 %), the decode workers about 3 %. Per frame, timed in-process: "
+    "validation and decoding 2.3 ms, of it the per-camera numeric checks 0.8 ms (0.13 ms a camera), JPEG decoding "
+    "0.84 ms (0.14 ms a camera) and the replay digest 0.27 ms; the hand-over to a worker thread 0.12 to 0.16 ms plus "
+    "the fan-out to the decode pool (up to eight thread wake-ups, each slow while the cores are taken); msgpack "
+    "parsing and validating the body 0.06 ms; building and encoding the reply 0.08 ms. After the steps the vectorised "
+    "checks take 0.17 ms for six cameras and the digest 0.17 ms. The shipped path under `py-spy record --gil` (the "
+    "time some thread held the GIL): the plan route 27 % (validation and decoding 16 %), h11 parsing the request 6.6 %, "
+    "the reply through the middleware 7 %, the commit 5 %, body parsing 3.7 %, the hand-over to the engine queue 2.9 %, "
+    "the engine thread's Python around onnxruntime 12 %. What is left is mostly fixed per request: the HTTP exchange "
+    "(h11 and Starlette on the server, httpx in the client; an empty `GET /healthz` is the floor), six JPEG decodes, "
+    "and the engine hop, which stays because inference never runs on the event loop."
+)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``resworld bench overhead`` (also ``python -m bench.overhead``)."""
+    d = OverheadConfig()
+    parser.add_argument("--model-dir", type=Path, default=d.model_dir, help="exported model (default %(default)s)")
+    parser.add_argument("--rounds", type=int, default=None, help=f"alternating rounds (default {d.rounds}, smoke 2)")
+    parser.add_argument("--frames", type=int, default=None, help=f"timed frames per step, format and round (default {d.frames}, smoke 2)")
+    parser.add_argument("--threads", type=int, default=d.threads, help="server onnxruntime intra-op threads (default %(default)s)")
+    parser.add_argument("--steps", type=_names, default=d.steps,
+                        help=f"comma-separated cumulative steps to run, in order (default all: {','.join(d.steps)})")
+    parser.add_argument("--image-formats", type=_names, default=d.image_formats,
+                        help=f"comma-separated of {','.join(IMAGE_FORMATS)} (default %(default)s)")
+    parser.add_argument("--smoke", action="store_true", help="2 rounds of 2 frames: a check of the code, not a measurement")
+    parser.add_argument("--write-docs", action="store_true", help=f"rewrite the committed {DOCS_MARKDOWN} section and {DOCS_JSON}")
+    parser.add_argument("--json", type=Path, default=None, help=f"write the run here (--write-docs: {DOCS_JSON})")
+    parser.add_argument("--markdown", type=Path, default=None, help=f"the page to write the section into (default: beside the JSON, FILE.md; --write-docs: {DOCS_MARKDOWN})")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def config_from_args(args: argparse.Namespace) -> OverheadConfig:
+    d = OverheadConfig()
+    return OverheadConfig(
+        model_dir=Path(args.model_dir),
+        rounds=args.rounds if args.rounds is not None else (2 if args.smoke else d.rounds),
+        frames=args.frames if args.frames is not None else (2 if args.smoke else d.frames),
+        floor_requests=3 if args.smoke else d.floor_requests,
+        threads=args.threads,
+        steps=tuple(args.steps),
+        image_formats=tuple(args.image_formats),
+        smoke=args.smoke,
+    )
+
+
+def output_paths(args: argparse.Namespace) -> tuple[Path, Path]:
+    """(JSON, page); ValueError naming the option when the committed docs/ would be written without ``--write-docs``."""
+    if args.write_docs and args.smoke:
+        raise ValueError("--write-docs: a smoke run's numbers are not measurements; it cannot rewrite docs/")
+    json_path = args.json or (DOCS_JSON if args.write_docs else None)
+    if json_path is None:
+        raise ValueError("--json: required (or --write-docs for the run that rewrites docs/)")
+    page = args.markdown or (DOCS_MARKDOWN if args.write_docs else Path(json_path).with_suffix(".md"))
+    if not args.write_docs:
+        docs = DOCS_MARKDOWN.parent.resolve()
+        for flag, path in (("--json", json_path), ("--markdown", page)):
+            if Path(path).resolve().parent == docs:
+                raise ValueError(f"{flag} {path}: docs/ is written by a run with --write-docs only")
+    return Path(json_path), Path(page)
+
+
+def command_line(args: argparse.Namespace, cfg: OverheadConfig) -> str:
+    """The command that reproduces this run (the section's first line quotes it)."""
+    parts = ["resworld", "bench", "overhead"]
+    parts += ["--smoke"] if cfg.smoke else []
+    parts += ["--write-docs"] if args.write_docs else []
+    parts += ["--model-dir", str(cfg.model_dir), "--rounds", str(cfg.rounds), "--frames", str(cfg.frames), "--threads", str(cfg.threads)]
+    if cfg.steps != OverheadConfig.steps:
+        parts += ["--steps", ",".join(cfg.steps)]
+    if cfg.image_formats != OverheadConfig.image_formats:
+        parts += ["--image-formats", ",".join(cfg.image_formats)]
+    json_path, page = output_paths(args)
+    if not args.write_docs or json_path != DOCS_JSON:
+        parts += ["--json", str(json_path)]
+    if args.markdown is not None:
+        parts += ["--markdown", str(page)]
+    return shlex.join(parts)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``resworld bench overhead``: measure, then write the JSON and the page's ``overhead`` section."""
+    from bench.report import write_owned_section
+
+    try:
+        cfg = config_from_args(args)
+        json_path, page = output_paths(args)
+    except ValueError as exc:
+        print(f"resworld bench overhead: {exc}", file=sys.stderr)
+        return 2
+    log = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    doc = measure(cfg, log)
+    command = command_line(args, cfg)
+    doc.update(command=command, json_path=str(json_path), markdown_path=str(page))
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    write_owned_section(page, SECTION, markdown(doc, command))
+    t = doc["target"]
+    for r in doc["rows"]:
+        log(f"{r['step']:18s} {r['image_format']:5s} client {r['client_ms']:7.2f}  model {r['model_ms']:7.2f}  "
+            f"overhead {r['overhead_ms']:5.2f} ms {r['overhead_pct']:5.1f} % {_interval(r['overhead_pct_ci'], '.1f')}")
+    log(f"target {t['target']}: {t['value_pct']:.1f} % {_interval(t['ci95'], '.1f')} -> {t['verdict']}")
+    print(f"wrote {json_path} and the {SECTION!r} section of {page}", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="resworld bench overhead", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run_command(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""``resworld bench overhead`` at smoke size: real servers, the JSON and the page section come out.
+
+One step (the shipped defaults: one server to start), JPEG only, two rounds of two
+frames: a check of the code; the step comparisons are checked on made-up rounds.
+Nothing here looks at how fast anything was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from bench import cli, overhead
+
+SHIPPED = Path(__file__).resolve().parents[2] / "weights" / "tiny-export"
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    from resworld_cli import main
+
+    out = tmp_path_factory.mktemp("overhead")
+    json_path = out / "overhead.json"
+    page = out / "BENCHMARKS.md"
+    page.write_text("# Benchmarks\n\nkept text\n")
+    code = main(["bench", "overhead", "--smoke", "--quiet", "--model-dir", str(SHIPPED), "--steps", "inline_parse", "--image-formats", "jpeg",
+                 "--json", str(json_path), "--markdown", str(page)])
+    return code, json.loads(json_path.read_text()), page.read_text()
+
+
+def test_the_run_writes_its_json(smoke):
+    code, doc, _ = smoke
+    assert code == 0
+    assert doc["smoke"] is True
+    assert [s["key"] for s in doc["steps"]] == ["inline_parse"]
+    assert doc["steps"][0]["settings"] == overhead.step_settings(len(overhead.STEPS) - 1)
+    assert [(r["step"], r["image_format"]) for r in doc["rows"]] == [("inline_parse", "jpeg")]
+    for r in doc["rows"]:
+        assert r["rounds"] == 2 and r["requests"] == 4
+        for key in ("client_ms", "server_total_ms", "model_ms", "decode_ms", "overhead_ms", "overhead_pct", "http_floor_ms"):
+            assert isinstance(r[key], float) and r[key] == r[key], key
+        assert len(r["overhead_ms_per_round"]) == 2 and len(r["server_cpu_ms_per_round"]) == 2
+        assert r["server_cpu_ms"] > 0  # the server's threads ran the model, at least
+        assert r["overhead_pct_ci"] is None  # fewer than 3 rounds: no interval
+    assert doc["deltas"] == []
+    assert doc["target"]["step"] == "inline_parse" and doc["target"]["verdict"] is None
+    assert doc["command"].startswith("resworld bench overhead --smoke ")
+
+
+def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
+    _, doc, text = smoke
+    assert text.startswith("# Benchmarks\n\nkept text\n")
+    assert "<!-- run: overhead -->" in text and "<!-- end run: overhead -->" in text
+    assert "## Service overhead, step by step" in text and "Smoke run" in text
+    assert text.count("| + msgpack up to 4 MiB parsed on the loop") == 1
+    assert doc["command"] in text
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="resworld bench")
+    cli.add_arguments(parser)
+    return parser.parse_args(["overhead", *argv])
+
+
+def test_docs_are_written_only_by_a_full_run_with_write_docs(capsys):
+    assert overhead.run_command(_args("--smoke", "--write-docs")) == 2
+    assert "smoke run" in capsys.readouterr().err
+    assert overhead.run_command(_args("--json", "docs/x.json")) == 2
+    assert "--write-docs only" in capsys.readouterr().err
+    assert overhead.run_command(_args()) == 2
+    assert "--json: required" in capsys.readouterr().err
+    assert overhead.output_paths(_args("--write-docs")) == (overhead.DOCS_JSON, overhead.DOCS_MARKDOWN)
+
+
+def test_bad_steps_are_refused_with_their_names():
+    with pytest.raises(ValueError, match="unknown"):
+        overhead.config_from_args(_args("--steps", "reference,warp_speed", "--json", "/tmp/o.json"))
+    with pytest.raises(ValueError, match="in the order"):
+        overhead.config_from_args(_args("--steps", "inline_decode,reference", "--json", "/tmp/o.json"))
+
+
+def test_the_quoted_command_parses_back_to_the_run():
+    args = _args("--write-docs", "--rounds", "12", "--frames", "16")
+    command = overhead.command_line(args, overhead.config_from_args(args))
+    assert command == "resworld bench overhead --write-docs --model-dir weights/tiny-export --rounds 12 --frames 16 --threads 0"
+    again = _args(*command.split()[3:])
+    assert overhead.config_from_args(again) == overhead.config_from_args(args)
+
+
+def test_each_step_adds_to_the_one_before():
+    assert overhead.step_settings(0) == overhead.REFERENCE
+    last = overhead.step_settings(len(overhead.STEPS) - 1)
+    from service.settings import Settings
+
+    shipped = Settings(model_dir="weights/tiny-export")
+    assert {k: getattr(shipped, k) for k in last} == last  # the last step is the shipped defaults
+    for i in range(1, len(overhead.STEPS)):
+        changed = {k for k, v in overhead.step_settings(i).items() if overhead.step_settings(i - 1)[k] != v}
+        assert changed == set(overhead.STEPS[i].settings), overhead.STEPS[i].key
+
+
+def _made_up_row(step: str, per_round_ms: list[float], cpu_ms: list[float]) -> dict:
+    request = {"client_ms": 0.0, "total_ms": 0.0, "model_ms": 10.0, "decode_ms": 0.0, "queue_ms": 0.0, "body_bytes": 1.0, "reply_bytes": 1.0}
+    rounds = [[{**request, "client_ms": 10.0 + ms}] for ms in per_round_ms]
+    return overhead._row(next(s for s in overhead.STEPS if s.key == step), "jpeg", rounds, [0.5] * len(rounds), cpu_ms)
+
+
+def test_a_change_inside_the_spread_is_within_noise():
+    rows = [
+        _made_up_row("reference", [3.0, 3.2, 2.9, 3.1, 3.0, 3.3], [30.0, 31.0, 30.5, 30.0, 31.5, 30.2]),
+        _made_up_row("vectorised_checks", [2.0, 2.1, 1.9, 2.2, 2.0, 2.1], [30.1, 30.9, 30.7, 29.8, 31.4, 30.4]),  # lower latency, CPU alike
+        _made_up_row("fast_digest", [2.1, 1.9, 2.0, 2.0, 2.2, 1.9], [29.0, 30.0, 29.4, 29.1, 30.5, 29.2]),  # the other way round
+    ]
+    assert rows[0]["overhead_ms"] == pytest.approx(3.05) and rows[0]["overhead_pct"] == pytest.approx(30.5)
+    deltas = {(d["step"], d["vs"]): d for d in overhead._deltas(rows)}
+    assert deltas[("vectorised_checks", "reference")]["verdict"] == "lower"
+    assert deltas[("fast_digest", "vectorised_checks")]["verdict"] == "within noise"
+    assert deltas[("fast_digest", "reference")]["verdict"] == "lower"
+    assert deltas[("vectorised_checks", "reference")]["cpu_verdict"] == "within noise"
+    assert deltas[("fast_digest", "vectorised_checks")]["cpu_verdict"] == "lower"
+    assert rows[2]["server_cpu_ms"] == pytest.approx(29.3)
+    target = overhead._target(rows)
+    assert target["step"] == "fast_digest" and target["verdict"] == "fail"  # ~20 % against <= 10 %
+    text = overhead.markdown({"generated_at": "t", "duration_s": 1.0, "machine": {"cpus": 2, "platform": "p"},
+                              "config": {"threads": 0, "frames": 1, "rounds": 6}, "steps": [{"key": s.key, "label": s.label}
+                              for s in overhead.STEPS[:3]], "rows": rows, "deltas": overhead._deltas(rows), "target": target}, "cmd")
+    assert "within noise" in text and "**fail**" in text
