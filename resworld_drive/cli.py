@@ -27,6 +27,7 @@ import argparse
 import concurrent.futures
 import contextlib
 import json
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -274,6 +275,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--watch", metavar="[HOST:]PORT",
                         help="show each episode live in the viewer page with its scene (served here on PORT, "
                              "loopback unless HOST is given; 0: any free port); one URL printed per episode")
+    parser.add_argument("--watch-speed", type=float, default=1.0, metavar="X",
+                        help="while a page watches an episode, run it at X times wall-clock speed (default 1: as it "
+                             "would happen; 0: as fast as it computes)")
     parser.add_argument("--record", type=Path, metavar="DIR",
                         help="write each episode and method to DIR/<episode id>.<method>.mcap (Foxglove schemas)")
 
@@ -290,6 +294,8 @@ def run(args: argparse.Namespace) -> int:
         if config.needs_service and target is None:
             raise ValueError("the methods model, prior and model_no_ego need the service: give --url or --model-dir")
         watch = None if args.watch is None else WatchAddress.parse(args.watch)
+        if not (args.watch_speed >= 0 and math.isfinite(args.watch_speed)):
+            raise ValueError(f"--watch-speed {args.watch_speed}: must be a finite number >= 0")
         if args.record is not None and args.record.exists() and not args.record.is_dir():
             raise ValueError(f"--record {args.record}: not a directory")
     except ValueError as exc:
@@ -298,7 +304,7 @@ def run(args: argparse.Namespace) -> int:
     say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     try:
         with contextlib.ExitStack() as stack:
-            taps, connect = observers(config, target, watch, args.record, stack, say)
+            taps, connect = observers(config, target, watch, args.record, stack, say, args.watch_speed)
             result = run_drive(config, target, args.ego_mlp, progress=say, connect=connect, observe=taps)
     except FileNotFoundError as exc:  # ego-MLP weights
         print(f"resworld drive: {exc}", file=sys.stderr)
@@ -315,9 +321,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def observers(config: DriveConfig, target: ServiceTarget | None, watch: WatchAddress | None, record_dir: Path | None,
-              stack: contextlib.ExitStack, say: Callable[[str], None] = print,
+              stack: contextlib.ExitStack, say: Callable[[str], None] = print, watch_speed: float = 0.0,
               ) -> tuple[DriveTaps | None, Callable[[ServiceTarget], ServiceConnection]]:
     """The run's observers and service connection for ``--watch`` and ``--record`` (``watch.py``).
+
+    ``watch_speed`` paces a watched episode (``watch.Pacer``; 0: no pacing).
 
     With ``--watch`` and ``--model-dir`` the in-process service is served on the watch
     address (with the scene route) and the drive plans through it over loopback, so the
@@ -366,7 +374,7 @@ def observers(config: DriveConfig, target: ServiceTarget | None, watch: WatchAdd
 
         sink = recorder
 
-    taps = DriveTaps(hub, sink, url, say)
+    taps = DriveTaps(hub, sink, url, say, speed=watch_speed)
     taps.announce([SceneEntry(session_id_for(s.episode_id, m), s.episode_id, m,
                               session_id_for(s.episode_id, m) if m in SERVICE_METHODS else None)
                    for s in config.specs() for m in config.methods])

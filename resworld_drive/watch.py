@@ -42,6 +42,7 @@ import math
 import re
 import socket
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -641,17 +642,22 @@ class SceneTap:
     """The :class:`episode.EpisodeObserver` of one episode and method: builds each step's scene
     (only while someone watches or records) and hands it to the hub and the sinks."""
 
-    def __init__(self, builder: SceneBuilder, hub: SceneHub | None = None, sinks: Sequence[SceneSink] = ()):
+    def __init__(self, builder: SceneBuilder, hub: SceneHub | None = None, sinks: Sequence[SceneSink] = (),
+                 pace: "Pacer | None" = None):
         self.builder = builder
         self.hub = hub
         self.sinks = list(sinks)
+        self.pace = pace
         self.last: SceneFrame | None = None
         self._finished = False
 
     def on_plan(self, step: PlanStep) -> None:
         key = self.builder.key
         self.builder.note(step)
-        if not self.sinks and (self.hub is None or not self.hub.watching(key)):
+        watched = self.hub is not None and self.hub.watching(key)
+        if self.pace is not None:
+            self.pace.wait(step.t if watched else None)
+        if not self.sinks and not watched:
             return
         scene = self.builder.build(step)
         self.last = scene
@@ -677,6 +683,34 @@ class SceneTap:
             sink.finish(result, scores)
 
 
+class Pacer:
+    """Holds a watched episode to ``speed`` x wall-clock time, so a page shows it as it would happen.
+
+    The drive simulates faster than real time; while a page watches an episode, each
+    replanning step waits until ``(t - t0) / speed`` seconds of wall time have passed since
+    the first watched step (``t0``). An unwatched step resets the anchor and never waits.
+    """
+
+    def __init__(self, speed: float, clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        if not speed > 0:
+            raise ValueError(f"watch speed must be > 0, got {speed}")
+        self.speed, self.clock, self.sleep = speed, clock, sleep
+        self._anchor: tuple[float, float] | None = None  # (episode time, wall time) of the first watched step
+
+    def wait(self, t: float | None) -> None:
+        """Before the step at episode time ``t`` (None: the step is not watched)."""
+        if t is None:
+            self._anchor = None
+            return
+        now = self.clock()
+        if self._anchor is None:
+            self._anchor = (t, now)
+            return
+        due = self._anchor[1] + (t - self._anchor[0]) / self.speed
+        if due > now:
+            self.sleep(due - now)
+
+
 class DriveTaps:
     """The observers of a run, one per episode and method (``cli.run_drive``'s ``observe``).
 
@@ -686,11 +720,13 @@ class DriveTaps:
         url: the page of one key, printed when its episode starts (``--watch``), or None.
         say: where that line goes.
         config: what a scene holds.
+        speed: a watched episode runs at this many times wall-clock speed (0: as fast as it computes).
     """
 
     def __init__(self, hub: SceneHub | None = None, sink: Callable[[SceneEntry], SceneSink] | None = None,
                  url: Callable[[SceneEntry], str] | None = None, say: Callable[[str], None] = print,
-                 config: SceneConfig = SceneConfig()):
+                 config: SceneConfig = SceneConfig(), speed: float = 0.0):
+        self.speed = speed
         self.hub = hub
         self.sink = sink
         self.url = url
@@ -717,11 +753,12 @@ class DriveTaps:
         if first and self.url is not None:
             self.say(f"watch: episode {episode_id} ({method} first): {self.url(entry)}")
         sinks = [] if self.sink is None else [self.sink(entry)]
+        pace = Pacer(self.speed) if (self.speed > 0 and self.hub is not None) else None
         return SceneTap(SceneBuilder(entry.key, entry.episode_id, entry.method, entry.session_id, self.config),
-                        self.hub, sinks)
+                        self.hub, sinks, pace)
 
 __all__ = [
-    "LAYERS", "SCENE_PATH", "DriveTaps", "RunningScores", "SceneBuilder", "SceneConfig", "SceneFrame", "SceneHub", "SceneEntry",
+    "LAYERS", "SCENE_PATH", "DriveTaps", "Pacer", "RunningScores", "SceneBuilder", "SceneConfig", "SceneFrame", "SceneHub", "SceneEntry",
     "SceneRefused", "SceneSink", "SceneTap", "StepPdm", "WatchAddress", "WatchServer", "add_scene_routes", "crop",
     "lane_lines", "scene_app", "to_planning", "viewer_url",
 ]

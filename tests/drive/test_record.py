@@ -143,3 +143,6 @@ def test_a_record_path_that_is_a_file_is_refused(tmp_path, capsys):
     code = cli.main(["--scenes", "1", "--seed", "1", "--methods", "constant_velocity", "--json", str(tmp_path / "d.json"),
                      "--watch", "nowhere"])
     assert code == 2 and "--watch must be [HOST:]PORT" in capsys.readouterr().err
+    code = cli.main(["--scenes", "1", "--seed", "1", "--methods", "constant_velocity", "--json", str(tmp_path / "d.json"),
+                     "--watch", "0", "--watch-speed", "-1"])
+    assert code == 2 and "--watch-speed -1.0: must be a finite number >= 0" in capsys.readouterr().err

@@ -342,3 +342,29 @@ def test_a_baselines_page_is_served_by_the_drive_and_draws_the_scene_alone(brows
         assert orange > 0, "the plan's last waypoint is not drawn"
         page.close()
     assert errors == [], errors
+
+
+def test_a_watched_episode_runs_at_the_watch_speed_and_an_unwatched_one_never_waits():
+    """``--watch-speed``: while a page watches, step t waits until (t - t0) / speed of wall time has passed."""
+    from resworld_drive.watch import Pacer
+
+    now = [100.0]
+    waits: list[float] = []
+
+    def sleep(s: float) -> None:
+        waits.append(s)
+        now[0] += s
+
+    pacer = Pacer(2.0, clock=lambda: now[0], sleep=sleep)
+    pacer.wait(3.0)  # the first watched step anchors
+    now[0] += 0.1  # the step computed for 0.1 s
+    pacer.wait(3.5)  # 0.5 s of episode at 2x = 0.25 s of wall time: 0.15 s left
+    assert waits == pytest.approx([0.15])
+    now[0] += 1.0  # slower than the pace: no wait
+    pacer.wait(4.0)
+    assert len(waits) == 1
+    pacer.wait(None)  # unwatched: no wait, and the next watched step anchors afresh
+    pacer.wait(9.0)
+    assert len(waits) == 1
+    with pytest.raises(ValueError, match="must be > 0"):
+        Pacer(0.0)
