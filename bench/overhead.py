@@ -2,6 +2,7 @@
 
     resworld bench overhead --write-docs                    # docs/BENCHMARKS.md (section "overhead") + docs/overhead.json
     resworld bench overhead --smoke --json /tmp/o.json      # a check of the code: /tmp/o.json + /tmp/o.md
+    resworld bench overhead --transports websocket --json /tmp/o.json   # the websocket stream only
 
 DESIGN section 4 wants the service overhead (HTTP, decode, state, serialisation) at
 most 10 % of the tiny model time at concurrency 1. Each optimisation of the request
@@ -12,14 +13,21 @@ defaults, and streams the same rendered frames to each, one request at a time, i
 alternating rounds (forward on even rounds, backward on odd ones), so that a burst of
 load on a shared machine lands on every step alike.
 
-Per request: the client's latency (body pre-encoded; send until the reply's last
-byte, httpx on a kept-alive connection), the server's ``total_ms`` (arrival to
-result) and model time (image + bev + head). Overhead = client - model; overhead %
-= overhead / model. Per round and step also the server's CPU time per request (all
-its threads, model included), which a busy machine does not inflate the way it does
-wall time. Each round gives one median per step; the 95 % intervals resample whole
-rounds (``bench.timing.bootstrap_ci``), and a step's change against the one before is
-the paired per-round difference: an interval that holds 0 is "within noise".
+Two transports carry the same frames to the same servers, one frame at a time,
+waiting for each reply: ``http`` (one ``POST /v1/plan`` msgpack request per frame,
+httpx on a kept-alive connection) and ``websocket`` (one msgpack binary message per
+frame on ``WS /v1/sessions/{id}/stream``, one connection per session, the
+``websockets`` sync client the SDK's ``SessionStream`` uses).
+
+Per frame: the client's latency (body pre-encoded; send until the reply's last
+byte), the server's ``total_ms`` (arrival to result) and model time (image + bev +
+head). Overhead = client - model; overhead % = overhead / model. Per round, step and
+transport also the server's CPU time per frame (all its threads, model included),
+which a busy machine does not inflate the way it does wall time. Each round gives one
+median per step and transport; the 95 % intervals resample whole rounds
+(``bench.timing.bootstrap_ci``), and a step's change against the one before, like the
+websocket against HTTP on the last step, is the paired per-round difference: an
+interval that holds 0 is "within noise".
 """
 
 from __future__ import annotations
@@ -67,6 +75,11 @@ STEPS: tuple[Step, ...] = (
     Step("inline_parse", "+ msgpack up to 4 MiB parsed on the loop (= shipped defaults)", {"inline_parse_max_bytes_msgpack": 4 * 1024 * 1024}),
 )
 IMAGE_FORMATS = {"jpeg": "msgpack, binary JPEG", "raw": "msgpack, raw pixels"}
+TRANSPORTS = {
+    "http": "HTTP `POST /v1/plan`",
+    "websocket": "websocket `/v1/sessions/{id}/stream`",
+}
+WS_MAX_MESSAGE_BYTES = 16 * 1024 * 1024  # the SDK's limit (clients.sdk.stream.MAX_MESSAGE_BYTES)
 
 
 def step_settings(upto: int) -> dict[str, Any]:
@@ -83,12 +96,13 @@ class OverheadConfig:
     (the session's first: each round streams into a new session)."""
 
     model_dir: Path = Path("weights/tiny-export")
-    rounds: int = 16
-    frames: int = 16
+    rounds: int = 12
+    frames: int = 12
     floor_requests: int = 10  # GET /healthz per step and round: the HTTP round trip alone
     threads: int = 0  # onnxruntime intra-op threads of every server (0: its default)
     steps: tuple[str, ...] = tuple(s.key for s in STEPS)
     image_formats: tuple[str, ...] = tuple(IMAGE_FORMATS)
+    transports: tuple[str, ...] = tuple(TRANSPORTS)
     smoke: bool = False
     seed: int = 0
 
@@ -107,6 +121,11 @@ class OverheadConfig:
         bad = [f for f in self.image_formats if f not in IMAGE_FORMATS]
         if bad or not self.image_formats:
             problems.append(f"image formats: unknown {bad or 'none given'}; choose from {', '.join(IMAGE_FORMATS)}")
+        bad = [t for t in self.transports if t not in TRANSPORTS]
+        if bad or not self.transports:
+            problems.append(f"transports: unknown {bad or 'none given'}; choose from {', '.join(TRANSPORTS)}")
+        elif len(set(self.transports)) != len(self.transports):
+            problems.append("transports must be given once each")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -124,30 +143,98 @@ def _frames(model_dir: Path, count: int, seed: int) -> list[Any]:
     return list(scene.frames("keyframe", RenderConfig(height=m.image_height, width=m.image_width)))[:count]
 
 
-def _bodies(frames: list[Any], session_id: str, image_format: str) -> list[bytes]:
-    from clients.sdk import PlanRequest, encode, frame_from_world
+def _wire_frames(frames: list[Any], image_format: str) -> list[Any]:
+    """The rendered frames as request frames, images encoded once (``StreamFrame``: no session yet)."""
+    from clients.sdk import frame_from_world
 
-    return [encode(PlanRequest(frames=[frame_from_world(f, session_id=session_id, image_format=image_format)]), "msgpack") for f in frames]
+    return [frame_from_world(f, image_format=image_format) for f in frames]
 
 
-def _stream(client: httpx.Client, bodies: list[bytes]) -> list[dict[str, float]]:
-    """One request at a time; per request the client latency and the server's own split."""
+def _bodies(wire: list[Any], session_id: str, transport: str) -> list[bytes]:
+    """The frames as pre-encoded msgpack: ``POST /v1/plan`` bodies of one frame of ``session_id``, or stream messages
+    (the stream's path names the session)."""
+    from clients.sdk import PlanRequest, encode, to_plan_frame, to_stream_frame
+
+    if transport == "http":
+        return [encode(PlanRequest(frames=[to_plan_frame(f, session_id)]), "msgpack") for f in wire]
+    return [encode(to_stream_frame(f), "msgpack") for f in wire]
+
+
+Send = Callable[[bytes], bytes]  # one body out, the reply's bytes back (raises on a refusal)
+
+
+def _http_sender(client: httpx.Client) -> tuple[Send, Callable[[bytes], Any]]:
+    """``POST /v1/plan`` on ``client``'s kept-alive connection, and the reply's timing."""
     from clients.sdk.wire import decode
     from service.schemas import PlanResponse
 
     headers = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
+
+    def send(body: bytes) -> bytes:
+        response = client.post("/v1/plan", content=body, headers=headers)
+        data = response.content
+        if response.status_code != 200:
+            raise RuntimeError(f"plan failed: {response.status_code} {data[:300]!r}")
+        return data
+
+    return send, lambda data: decode(data, PlanResponse, True).results[0].timing
+
+
+def _ws_sender(ws: Any) -> tuple[Send, Callable[[bytes], Any]]:
+    """One binary message on the open stream ``ws`` (``websockets.sync``), its reply, and the reply's timing."""
+    from clients.sdk import decode_reply
+
+    def send(message: bytes) -> bytes:
+        ws.send(message)
+        data = ws.recv(timeout=120.0)
+        if not isinstance(data, bytes):  # a msgpack message is answered in msgpack; text is an error envelope
+            raise RuntimeError(f"stream reply is text, not msgpack: {data[:300]!r}")
+        return data
+
+    return send, lambda data: decode_reply(data).timing  # an error envelope raises APIError
+
+
+def _stream(send: Send, timing: Callable[[bytes], Any], bodies: list[bytes]) -> list[dict[str, float]]:
+    """One frame at a time over ``send``; per frame the client latency and the server's own split (``timing``)."""
     rows = []
     for body in bodies:
         start = time.perf_counter()
-        response = client.post("/v1/plan", content=body, headers=headers)
-        data = response.content
+        data = send(body)
         client_ms = (time.perf_counter() - start) * 1e3
-        if response.status_code != 200:
-            raise RuntimeError(f"plan failed: {response.status_code} {data[:300]!r}")
-        t = decode(data, PlanResponse, True).results[0].timing
+        t = timing(data)
         rows.append({"client_ms": client_ms, "total_ms": t.total_ms, "model_ms": t.image_ms + t.bev_ms + t.head_ms,
                      "decode_ms": t.decode_ms, "queue_ms": t.queue_ms, "body_bytes": len(body), "reply_bytes": len(data)})
     return rows
+
+
+def _ws_connect(server: Any, session_id: str) -> Any:
+    """The session's stream, opened as the SDK's ``SessionStream`` opens it (``websockets`` defaults: it offers
+    permessage-deflate, which the service declines)."""
+    from websockets.sync.client import connect
+
+    url = f"{server.ws_url}/v1/sessions/{session_id}/stream"
+    return connect(url, additional_headers={"X-Session-Id": session_id}, max_size=WS_MAX_MESSAGE_BYTES)
+
+
+def _ws_extensions(server: Any) -> list[str]:
+    """The websocket extensions the server agrees to (opening a stream creates no session; none is sent)."""
+    with _ws_connect(server, "extensions-check") as ws:
+        return [e.name for e in ws.protocol.extensions]
+
+
+def _session(server: Any, client: httpx.Client, transport: str, session_id: str, bodies: list[bytes],
+             pid: int | None = None) -> tuple[list[dict[str, float]], float]:
+    """Stream ``bodies`` into ``session_id`` over ``transport``: the per-frame rows and, with ``pid``,
+    the server's CPU ms per frame. A websocket is opened for the session (untimed) and closed after it."""
+    with ExitStack() as stack:
+        if transport == "http":
+            send, timing = _http_sender(client)
+        else:
+            send, timing = _ws_sender(stack.enter_context(_ws_connect(server, session_id)))
+        before = cpu_ns(pid) if pid is not None else 0
+        rows = _stream(send, timing, bodies)
+        cpu_ms = (cpu_ns(pid) - before) / 1e6 / len(rows) if pid is not None else 0.0
+    return rows, cpu_ms
 
 
 def _floor(client: httpx.Client, n: int) -> float:
@@ -185,13 +272,17 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
     index = {s.key: i for i, s in enumerate(STEPS)}
     steps = [STEPS[index[k]] for k in cfg.steps]
     log(f"overhead: rendering {cfg.frames + 1} frames")
-    frames = _frames(cfg.model_dir, cfg.frames + 1, cfg.seed)
-    # samples[(step, format)][round] = per-request rows of that round
-    samples: dict[tuple[str, str], list[list[dict[str, float]]]] = {(s.key, f): [] for s in steps for f in cfg.image_formats}
+    rendered = _frames(cfg.model_dir, cfg.frames + 1, cfg.seed)
+    wire = {f: _wire_frames(rendered, f) for f in cfg.image_formats}
+    warm = wire.get("jpeg") or _wire_frames(rendered[:2], "jpeg")
+    # samples[(step, format, transport)][round] = per-frame rows of that round
+    keys = [(s.key, f, t) for s in steps for f in cfg.image_formats for t in cfg.transports]
+    samples: dict[tuple[str, str, str], list[list[dict[str, float]]]] = {key: [] for key in keys}
     floors: dict[str, list[float]] = {s.key: [] for s in steps}
-    cpu: dict[tuple[str, str], list[float]] = {key: [] for key in samples}  # server CPU ms per request, per round
+    cpu: dict[tuple[str, str, str], list[float]] = {key: [] for key in keys}  # server CPU ms per frame, per round
+    extensions: list[str] | None = None  # negotiated on the websocket (the same for every step's server)
     with ExitStack() as stack:
-        clients, pids = {}, {}
+        servers, clients = {}, {}
         for step in steps:
             settings = {"RESWORLD_INTRA_OP_THREADS": str(cfg.threads)}
             settings.update({f"RESWORLD_{k.upper()}": str(v).lower() if isinstance(v, bool) else str(v)
@@ -199,22 +290,29 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
             log(f"overhead: starting the server of step {step.key}")
             server = stack.enter_context(ServerProcess(cfg.model_dir, settings))
             client = stack.enter_context(httpx.Client(base_url=server.url, timeout=120.0))
-            _stream(client, _bodies(frames[:2], f"warm-{step.key}", "jpeg"))  # first-call allocations, excluded
+            for transport in cfg.transports:  # first-call allocations, excluded
+                session_id = f"warm-{step.key}-{transport}"
+                _session(server, client, transport, session_id, _bodies(warm[:2], session_id, transport))
             client.get("/healthz").raise_for_status()
-            clients[step.key], pids[step.key] = client, server.pid
+            if "websocket" in cfg.transports and extensions is None:
+                extensions = _ws_extensions(server)
+            servers[step.key], clients[step.key] = server, client
         for r in range(cfg.rounds):
             order = steps if r % 2 == 0 else steps[::-1]
-            log(f"overhead: round {r + 1}/{cfg.rounds} ({' -> '.join(s.key for s in order)})")
+            transports = cfg.transports if r % 2 == 0 else cfg.transports[::-1]
+            log(f"overhead: round {r + 1}/{cfg.rounds} ({' -> '.join(s.key for s in order)}; {', '.join(transports)})")
             for step in order:
-                client = clients[step.key]
+                server, client = servers[step.key], clients[step.key]
                 for image_format in cfg.image_formats:
-                    bodies = _bodies(frames, f"r{r}-{step.key}-{image_format}", image_format)
-                    before = cpu_ns(pids[step.key])
-                    rows = _stream(client, bodies)
-                    cpu[(step.key, image_format)].append((cpu_ns(pids[step.key]) - before) / 1e6 / len(rows))
-                    samples[(step.key, image_format)].append(rows[1:])  # the session's first frame excluded
+                    for transport in transports:
+                        session_id = f"r{r}-{step.key}-{image_format}-{transport}"
+                        bodies = _bodies(wire[image_format], session_id, transport)
+                        rows, cpu_ms = _session(server, client, transport, session_id, bodies, server.pid)
+                        cpu[(step.key, image_format, transport)].append(cpu_ms)
+                        samples[(step.key, image_format, transport)].append(rows[1:])  # the session's first frame excluded
                 floors[step.key].append(_floor(client, cfg.floor_requests))
-    rows = [_row(step, f, samples[(step.key, f)], floors[step.key], cpu[(step.key, f)]) for f in cfg.image_formats for step in steps]
+    rows = [_row(step, f, samples[(step.key, f, t)], floors[step.key], cpu[(step.key, f, t)], t)
+            for t in cfg.transports for f in cfg.image_formats for step in steps]
     return {
         "generated_at": started,
         "duration_s": time.perf_counter() - t0,
@@ -224,6 +322,8 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
         "steps": [{"key": s.key, "label": s.label, "settings": step_settings(index[s.key])} for s in steps],
         "rows": rows,
         "deltas": _deltas(rows),
+        "transports": _transports(rows),
+        "websocket_extensions": extensions,
         "target": _target(rows),
     }
 
@@ -238,11 +338,16 @@ def _ci(per_round: np.ndarray) -> list[float] | None:
 
 
 def _row(
-    step: Step, image_format: str, rounds: list[list[dict[str, float]]], floors: list[float], cpu_ms: list[float] | None = None
+    step: Step,
+    image_format: str,
+    rounds: list[list[dict[str, float]]],
+    floors: list[float],
+    cpu_ms: list[float] | None = None,
+    transport: str = "http",
 ) -> dict[str, Any]:
-    """One step and image format: medians over every request, per-round medians for the intervals.
+    """One step, image format and transport: medians over every frame, per-round medians for the intervals.
 
-    ``cpu_ms``: the server's CPU time per request, one value per round (model included).
+    ``cpu_ms``: the server's CPU time per frame, one value per round (model included).
     """
     every = [q for rows in rounds for q in rows]
 
@@ -257,6 +362,7 @@ def _row(
         "label": step.label,
         "image_format": image_format,
         "encoding": IMAGE_FORMATS[image_format],
+        "transport": transport,
         "rounds": len(rounds),
         "requests": len(every),
         "client_ms": _med(client),
@@ -270,6 +376,7 @@ def _row(
         "overhead_ms_ci": _ci(per_round_ms),
         "overhead_pct": _med(per_round_pct),
         "overhead_pct_ci": _ci(per_round_pct),
+        "overhead_pct_per_round": per_round_pct.tolist(),
         "overhead_ms_per_round": per_round_ms.tolist(),
         "http_floor_ms": _med(floors),
         "server_cpu_ms": _med(cpu_ms) if cpu_ms else None,
@@ -302,29 +409,60 @@ def _paired(before: dict[str, Any], after: dict[str, Any], key: str) -> tuple[fl
 
 
 def _deltas(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Each step against the one before it (same image format), and the last against the first: the paired
-    per-round change of overhead ms (wall clock) and of the server's CPU ms per request."""
+    """Each step against the one before it (same image format and transport), and the last against the first:
+    the paired per-round change of overhead ms (wall clock) and of the server's CPU ms per frame."""
     out = []
-    for image_format in dict.fromkeys(r["image_format"] for r in rows):
-        mine = [r for r in rows if r["image_format"] == image_format]
-        pairs = list(zip(mine, mine[1:])) + ([(mine[0], mine[-1])] if len(mine) > 1 else [])
+    for transport, image_format in dict.fromkeys((r.get("transport", "http"), r["image_format"]) for r in rows):
+        mine = [r for r in rows if r["image_format"] == image_format and r.get("transport", "http") == transport]
+        pairs = list(zip(mine, mine[1:])) + ([(mine[0], mine[-1])] if len(mine) > 2 else [])  # 2 steps: one pair
         for before, after in pairs:
             delta, ci = _paired(before, after, "overhead_ms")
             cpu_delta, cpu_ci = _paired(before, after, "server_cpu_ms")
-            out.append({"step": after["step"], "vs": before["step"], "image_format": image_format, "delta_ms": delta,
-                        "delta_ms_ci": ci, "verdict": verdict(ci), "cpu_delta_ms": cpu_delta, "cpu_delta_ms_ci": cpu_ci,
-                        "cpu_verdict": verdict(cpu_ci)})
+            out.append({"step": after["step"], "vs": before["step"], "image_format": image_format, "transport": transport,
+                        "delta_ms": delta, "delta_ms_ci": ci, "verdict": verdict(ci), "cpu_delta_ms": cpu_delta,
+                        "cpu_delta_ms_ci": cpu_ci, "cpu_verdict": verdict(cpu_ci)})
+    return out
+
+
+def _target_verdict(ci: list[float] | None) -> str | None:
+    return {"lower": "pass", "higher": "fail", "within noise": "within noise", None: None}[verdict(ci, TARGET_PCT)]
+
+
+def _transports(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per image format, the last step measured (the shipped defaults when every step ran) over each transport,
+    and the paired per-round difference websocket - http of overhead % and ms (empty unless both ran)."""
+    out = []
+    for image_format in dict.fromkeys(r["image_format"] for r in rows):
+        last = {}
+        for r in rows:
+            if r["image_format"] == image_format:
+                last[r.get("transport", "http")] = r  # rows run through the steps in order: the last one stays
+        if not {"http", "websocket"} <= set(last):
+            continue
+        http, ws = last["http"], last["websocket"]
+        pct, pct_ci = _paired(http, ws, "overhead_pct")
+        ms, ms_ci = _paired(http, ws, "overhead_ms")
+        cpu, cpu_ci = _paired(http, ws, "server_cpu_ms")
+        out.append({
+            "step": http["step"], "image_format": image_format,
+            "http_pct": http["overhead_pct"], "http_pct_ci": http["overhead_pct_ci"], "http_verdict": _target_verdict(http["overhead_pct_ci"]),
+            "websocket_pct": ws["overhead_pct"], "websocket_pct_ci": ws["overhead_pct_ci"],
+            "websocket_verdict": _target_verdict(ws["overhead_pct_ci"]),
+            "delta_pct": pct, "delta_pct_ci": pct_ci, "delta_ms": ms, "delta_ms_ci": ms_ci, "verdict": verdict(pct_ci),
+            "cpu_delta_ms": cpu, "cpu_delta_ms_ci": cpu_ci, "cpu_verdict": verdict(cpu_ci),
+        })
     return out
 
 
 def _target(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The DESIGN target on the last step measured with JPEG (the shipped defaults when every step ran)."""
+    """The DESIGN target on the last step measured with JPEG over HTTP (``POST /v1/plan``, the path users are told
+    about; the shipped defaults when every step ran), else over the first transport measured."""
     jpeg = [r for r in rows if r["image_format"] == "jpeg"] or rows
-    last = jpeg[-1]
+    transport = "http" if any(r.get("transport", "http") == "http" for r in jpeg) else jpeg[0]["transport"]
+    last = [r for r in jpeg if r.get("transport", "http") == transport][-1]
     ci = last["overhead_pct_ci"]
-    result = {"lower": "pass", "higher": "fail", "within noise": "within noise", None: None}[verdict(ci, TARGET_PCT)]
-    return {"step": last["step"], "image_format": last["image_format"], "value_pct": last["overhead_pct"], "ci95": ci,
-            "target": f"<= {TARGET_PCT:g} %", "verdict": result}
+    return {"step": last["step"], "image_format": last["image_format"], "transport": transport, "value_pct": last["overhead_pct"],
+            "ci95": ci, "target": f"<= {TARGET_PCT:g} %", "verdict": _target_verdict(ci)}
 
 
 # --------------------------------------------------------------------------- the page
@@ -356,59 +494,101 @@ STEP_NOTES = {
 }
 
 
+def _against_target(pct: float | None, ci: list[float] | None, result: str | None) -> str:
+    shown = {"pass": "pass", "fail": "**fail**", "within noise": "within noise"}
+    return f"{_f(pct, '.1f')} {_interval(ci, '.1f')}" + (f": {shown[result]}" if result else "")
+
+
 def markdown(doc: dict[str, Any], command: str) -> str:
     """The ``overhead`` section of docs/BENCHMARKS.md."""
     cfg = doc["config"]
+    transports = cfg.get("transports") or ["http"]
+    carried = {
+        "http": "one `POST /v1/plan` msgpack request per frame (httpx, one kept-alive connection per server)",
+        "websocket": "one msgpack binary message per frame on `WS /v1/sessions/{id}/stream`, one connection per session "
+        "(the `websockets` sync client, the one `clients.sdk.SessionStream` uses)",
+    }
     lines = [
         "## Service overhead, step by step (`resworld bench overhead`)",
         "",
         f"Generated by `{command}` on {doc['generated_at']} in {doc['duration_s']:.0f} s ({doc['machine']['cpus']} CPUs, "
         f"{doc['machine']['platform']}); the numbers are also in `{doc.get('json_path') or 'the JSON'}`. One `resworld serve` "
         f"per step (onnxruntime intra-op threads {cfg['threads']}, 0 = default), each with one more fast path of the request path on "
-        "(`service/settings.py`); one session at a time streams a rendered scene at 2 Hz, one request at a time, "
-        f"{cfg['frames']} timed frames per step, image format and round (the session's first frame excluded), {cfg['rounds']} "
-        "rounds alternating the order of the steps. Medians of per-request values, ms; overhead = client latency - model "
+        "(`service/settings.py`); one session at a time streams a rendered scene at 2 Hz, one frame at a time, waiting for "
+        f"each reply, {cfg['frames']} timed frames per step, image format, transport and round (the session's first frame "
+        f"excluded), {cfg['rounds']} rounds alternating the order of the steps and of the transports. Transports: "
+        + "; ".join(f"{TRANSPORTS[t]}: {carried[t]}" for t in transports)
+        + (f". Websocket extensions the service agreed to: {', '.join(doc['websocket_extensions']) or 'none'}"
+           if doc.get("websocket_extensions") is not None else "")
+        + ". Medians of per-frame values, ms; overhead = client latency - model "
         "(image + bev + head), overhead % = overhead / model; intervals: 95 % bootstrap over rounds.",
         "",
     ]
     if doc.get("smoke"):
         lines += ["> **Smoke run**: a check of the benchmark code; its numbers are not measurements.", ""]
     lines += [
-        "| step | encoding | client ms | server total | model | decode | batching wait | other server | client extra "
+        "| step | transport | encoding | client ms | server total | model | decode | batching wait | other server | client extra "
         "| overhead ms [95 %] | **overhead %** [95 %] | HTTP floor | server CPU ms [95 %] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
         lines.append(
-            f"| {r['label']} | {r['encoding']} | {_f(r['client_ms'])} | {_f(r['server_total_ms'])} | {_f(r['model_ms'])} "
+            f"| {r['label']} | {TRANSPORTS[r.get('transport', 'http')]} | {r['encoding']} | {_f(r['client_ms'])} "
+            f"| {_f(r['server_total_ms'])} | {_f(r['model_ms'])} "
             f"| {_f(r['decode_ms'])} | {_f(r['queue_ms'])} | {_f(r['server_other_ms'])} | {_f(r['client_minus_server_ms'])} "
             f"| {_f(r['overhead_ms'])} {_interval(r['overhead_ms_ci'])} | **{_f(r['overhead_pct'], '.1f')}** "
             f"{_interval(r['overhead_pct_ci'], '.1f')} | {_f(r['http_floor_ms'])} "
             f"| {_f(r.get('server_cpu_ms'))} {_interval(r.get('server_cpu_ms_ci'))} |"
         )
     labels = {s["key"]: s["label"] for s in doc["steps"]}
-    lines += ["", "Server CPU ms = CPU time of all the server's threads per request (`/proc/PID/task/*/schedstat`), model "
+    lines += ["", "Server CPU ms = CPU time of all the server's threads per frame (`/proc/PID/task/*/schedstat`), model "
               "included: the model's share is the same in every step, so its change is the service's, and unlike wall "
-              "time it does not grow while the server waits for a core.", "",
-              "Each step against the one before (and the last against the reference): the paired per-round change of "
-              "overhead ms (wall clock) and of server CPU ms; an interval that holds 0 is within noise:", "",
-              "| step | vs | encoding | overhead change ms [95 %] | verdict | server CPU change ms [95 %] | verdict |",
-              "|---|---|---|---|---|---|---|"]
-    for d in doc["deltas"]:
-        lines.append(f"| {d['step']} | {d['vs']} | {IMAGE_FORMATS[d['image_format']]} | {_f(d['delta_ms'], '+.2f')} "
-                     f"{_interval(d['delta_ms_ci'])} | {d['verdict'] or '-'} | {_f(d.get('cpu_delta_ms'), '+.2f')} "
-                     f"{_interval(d.get('cpu_delta_ms_ci'))} | {d.get('cpu_verdict') or '-'} |")
+              "time it does not grow while the server waits for a core. HTTP floor = an empty `GET /healthz` on the "
+              "step's server (the HTTP round trip alone), the same for both transports' rows. Client extra = client - server "
+              "total: the server's clock starts when a request arrives, before its body is read, but when a websocket "
+              "message is whole, so over the websocket it also holds the message's reception."]
+    for transport in transports:
+        mine = [d for d in doc["deltas"] if d.get("transport", "http") == transport]
+        if not mine:
+            continue
+        lines += ["", f"Each step against the one before (and the last against the reference), {TRANSPORTS[transport]}: "
+                  "the paired per-round change of overhead ms (wall clock) and of server CPU ms; an interval that holds 0 "
+                  "is within noise:", "",
+                  "| step | vs | encoding | overhead change ms [95 %] | verdict | server CPU change ms [95 %] | verdict |",
+                  "|---|---|---|---|---|---|---|"]
+        for d in mine:
+            lines.append(f"| {d['step']} | {d['vs']} | {IMAGE_FORMATS[d['image_format']]} | {_f(d['delta_ms'], '+.2f')} "
+                         f"{_interval(d['delta_ms_ci'])} | {d['verdict'] or '-'} | {_f(d.get('cpu_delta_ms'), '+.2f')} "
+                         f"{_interval(d.get('cpu_delta_ms_ci'))} | {d.get('cpu_verdict') or '-'} |")
+    shown = {"pass": "pass", "fail": "**fail**", "within noise": "within noise", None: "-"}
+    if doc.get("transports"):
+        lines += ["", f"The two transports side by side, step `{doc['transports'][0]['step']}`: overhead % of each "
+                  f"(against the target <= {TARGET_PCT:g} %) and the paired per-round difference websocket - http "
+                  "(an interval that holds 0 is within noise):", "",
+                  "| encoding | HTTP overhead % [95 %] | websocket overhead % [95 %] | websocket - http, points [95 %] | "
+                  "ms [95 %] | verdict | server CPU change ms [95 %] |",
+                  "|---|---|---|---|---|---|---|"]
+        for c in doc["transports"]:
+            lines.append(
+                f"| {IMAGE_FORMATS[c['image_format']]} | {_against_target(c['http_pct'], c['http_pct_ci'], c['http_verdict'])} "
+                f"| {_against_target(c['websocket_pct'], c['websocket_pct_ci'], c['websocket_verdict'])} "
+                f"| {_f(c['delta_pct'], '+.1f')} {_interval(c['delta_pct_ci'], '.1f')} "
+                f"| {_f(c['delta_ms'], '+.2f')} {_interval(c['delta_ms_ci'])} | {c['verdict'] or '-'} "
+                f"| {_f(c['cpu_delta_ms'], '+.2f')} {_interval(c['cpu_delta_ms_ci'])} |"
+            )
     t = doc["target"]
-    shown = {"pass": "pass", "fail": "**fail**", "within noise": "within noise", None: "-"}[t["verdict"]]
     lines += ["", f"Target (DESIGN section 4, service overhead {t['target']} of tiny model time at concurrency 1), step "
-              f"`{t['step']}`, {IMAGE_FORMATS[t['image_format']]}: {_f(t['value_pct'], '.1f')} % "
-              f"{_interval(t['ci95'], '.1f')}: {shown}. The overhead is close to a fixed cost per request, so the share "
-              "depends on how fast the model runs on the machine: the same code is a smaller share where the model is slower.",
+              f"`{t['step']}`, {TRANSPORTS[t.get('transport', 'http')]}, {IMAGE_FORMATS[t['image_format']]}: "
+              f"{_f(t['value_pct'], '.1f')} % {_interval(t['ci95'], '.1f')}: {shown[t['verdict']]}. The overhead is close to "
+              "a fixed cost per frame, so the share depends on how fast the model runs on the machine: the same code is "
+              "a smaller share where the model is slower.",
               "", "What each step changes:", ""]
     for key, note in STEP_NOTES.items():
         if key in labels:
             lines.append(f"- `{key}` ({labels[key]}): {note}.")
     lines += ["", PROFILE_NOTE]
+    if "websocket" in transports:
+        lines += ["", STREAM_NOTE]
     return "\n".join(lines) + "\n"
 
 
@@ -431,6 +611,23 @@ PROFILE_NOTE = (
 )
 
 
+# the websocket path's per-message cost, profiled on a real server (see the route's docstring, service/routes/stream.py)
+STREAM_NOTE = (
+    "The websocket stream under the same profiler (tiny, msgpack + JPEG, one frame at a time, shipped defaults, "
+    "`py-spy record --threads --idle` on the server for 12 s, the same loaded machine). It used to cost more than HTTP: "
+    "the service agreed to permessage-deflate, which `websockets` clients (the SDK's too) offer, so each 70 KB JPEG "
+    "message was deflated by the client and inflated by the service before the route saw it, and every reply deflated: "
+    "about 3 ms a frame in zlib (overhead 7.1 ms over the websocket against 4.2 ms from a client that offered no "
+    "compression and 6.2 ms over HTTP, in one interleaved run). `resworld serve` now declines it "
+    "(`ws_per_message_deflate` off in `service/cli.py`; JPEG and raw pixels do not shrink under deflate). After "
+    "that the event loop is busy 6 % of wall time, 5.4 % in the stream route: 4 % validating and decoding the frame "
+    "(the six JPEG decodes 2 %), 0.6 % sending the reply; parsing the message, the admission gate and the metrics are "
+    "each under 0.3 %. A message takes the plan route's path (one parse, the planner with its engine hop, one reply "
+    "encoding) without the HTTP exchange: no h11, no headers, and the middleware runs once per connection (its send "
+    "wrapper once per reply), which is what the websocket saves against HTTP."
+)
+
+
 # --------------------------------------------------------------------------- command line
 
 
@@ -445,6 +642,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated cumulative steps to run, in order (default all: {','.join(d.steps)})")
     parser.add_argument("--image-formats", type=_names, default=d.image_formats,
                         help=f"comma-separated of {','.join(IMAGE_FORMATS)} (default %(default)s)")
+    parser.add_argument("--transports", type=_names, default=d.transports,
+                        help=f"comma-separated of {','.join(TRANSPORTS)} (default {','.join(d.transports)})")
     parser.add_argument("--smoke", action="store_true", help="2 rounds of 2 frames: a check of the code, not a measurement")
     parser.add_argument("--write-docs", action="store_true", help=f"rewrite the committed {DOCS_MARKDOWN} section and {DOCS_JSON}")
     parser.add_argument("--json", type=Path, default=None, help=f"write the run here (--write-docs: {DOCS_JSON})")
@@ -466,6 +665,7 @@ def config_from_args(args: argparse.Namespace) -> OverheadConfig:
         threads=args.threads,
         steps=tuple(args.steps),
         image_formats=tuple(args.image_formats),
+        transports=tuple(args.transports),
         smoke=args.smoke,
     )
 
@@ -496,6 +696,8 @@ def command_line(args: argparse.Namespace, cfg: OverheadConfig) -> str:
         parts += ["--steps", ",".join(cfg.steps)]
     if cfg.image_formats != OverheadConfig.image_formats:
         parts += ["--image-formats", ",".join(cfg.image_formats)]
+    if cfg.transports != OverheadConfig.transports:
+        parts += ["--transports", ",".join(cfg.transports)]
     json_path, page = output_paths(args)
     if not args.write_docs or json_path != DOCS_JSON:
         parts += ["--json", str(json_path)]
@@ -523,9 +725,12 @@ def run_command(args: argparse.Namespace) -> int:
     write_owned_section(page, SECTION, markdown(doc, command))
     t = doc["target"]
     for r in doc["rows"]:
-        log(f"{r['step']:18s} {r['image_format']:5s} client {r['client_ms']:7.2f}  model {r['model_ms']:7.2f}  "
+        log(f"{r['step']:18s} {r['image_format']:5s} {r['transport']:9s} client {r['client_ms']:7.2f}  model {r['model_ms']:7.2f}  "
             f"overhead {r['overhead_ms']:5.2f} ms {r['overhead_pct']:5.1f} % {_interval(r['overhead_pct_ci'], '.1f')}")
-    log(f"target {t['target']}: {t['value_pct']:.1f} % {_interval(t['ci95'], '.1f')} -> {t['verdict']}")
+    for c in doc["transports"]:
+        log(f"{c['step']} {c['image_format']}: http {c['http_pct']:.1f} %, websocket {c['websocket_pct']:.1f} %, "
+            f"websocket - http {c['delta_pct']:+.1f} points {_interval(c['delta_pct_ci'], '.1f')} -> {c['verdict']}")
+    log(f"target {t['target']} ({t['transport']}, {t['image_format']}): {t['value_pct']:.1f} % {_interval(t['ci95'], '.1f')} -> {t['verdict']}")
     print(f"wrote {json_path} and the {SECTION!r} section of {page}", file=sys.stderr)
     return 0
 

@@ -87,6 +87,10 @@ def uvicorn_options(settings: "Settings") -> dict[str, Any]:
         "log_config": None,
         "http": protocol_class(settings),
         "ws_max_size": settings.max_body_bytes,
+        # no permessage-deflate on the websockets: a stream message is JPEG or raw pixels, which deflate cannot
+        # shrink, yet negotiating it (websockets clients, the SDK's, offer it) costs ~3 ms a tiny frame in zlib:
+        # the client compressing, the service inflating before the route sees the message and deflating each reply
+        "ws_per_message_deflate": False,
         # h11 bounds an incomplete head itself; the protocol bounds a complete one
         "h11_max_incomplete_event_size": settings.max_header_bytes,
         "timeout_keep_alive": settings.keep_alive_timeout_s,

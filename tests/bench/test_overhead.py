@@ -1,8 +1,9 @@
 """``resworld bench overhead`` at smoke size: real servers, the JSON and the page section come out.
 
-One step (the shipped defaults: one server to start), JPEG only, two rounds of two
-frames: a check of the code; the step comparisons are checked on made-up rounds.
-Nothing here looks at how fast anything was.
+One step (the shipped defaults: one server to start), JPEG only, both transports (HTTP
+and the websocket stream), two rounds of two frames: a check of the code; the step and
+transport comparisons are checked on made-up rounds. Nothing here looks at how fast
+anything was.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench import cli, overhead
@@ -37,7 +39,9 @@ def test_the_run_writes_its_json(smoke):
     assert doc["smoke"] is True
     assert [s["key"] for s in doc["steps"]] == ["inline_parse"]
     assert doc["steps"][0]["settings"] == overhead.step_settings(len(overhead.STEPS) - 1)
-    assert [(r["step"], r["image_format"]) for r in doc["rows"]] == [("inline_parse", "jpeg")]
+    assert doc["config"]["transports"] == ["http", "websocket"]
+    assert [(r["step"], r["image_format"], r["transport"]) for r in doc["rows"]] == [
+        ("inline_parse", "jpeg", "http"), ("inline_parse", "jpeg", "websocket")]
     for r in doc["rows"]:
         assert r["rounds"] == 2 and r["requests"] == 4
         for key in ("client_ms", "server_total_ms", "model_ms", "decode_ms", "overhead_ms", "overhead_pct", "http_floor_ms"):
@@ -46,7 +50,16 @@ def test_the_run_writes_its_json(smoke):
         assert r["server_cpu_ms"] > 0  # the server's threads ran the model, at least
         assert r["overhead_pct_ci"] is None  # fewer than 3 rounds: no interval
     assert doc["deltas"] == []
+    (both,) = doc["transports"]
+    assert (both["step"], both["image_format"]) == ("inline_parse", "jpeg")
+    http, ws = doc["rows"]
+    assert (both["http_pct"], both["websocket_pct"]) == (http["overhead_pct"], ws["overhead_pct"])
+    assert both["delta_pct"] == pytest.approx(
+        float(np.median(np.array(ws["overhead_pct_per_round"]) - np.array(http["overhead_pct_per_round"]))))
+    assert both["verdict"] is None  # 2 rounds: no interval
+    assert doc["websocket_extensions"] == []  # the service declines permessage-deflate (service/cli.py)
     assert doc["target"]["step"] == "inline_parse" and doc["target"]["verdict"] is None
+    assert doc["target"]["transport"] == "http"
     assert doc["command"].startswith("resworld bench overhead --smoke ")
 
 
@@ -55,7 +68,13 @@ def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
     assert text.startswith("# Benchmarks\n\nkept text\n")
     assert "<!-- run: overhead -->" in text and "<!-- end run: overhead -->" in text
     assert "## Service overhead, step by step" in text and "Smoke run" in text
-    assert text.count("| + msgpack up to 4 MiB parsed on the loop") == 1
+    assert text.count("| + msgpack up to 4 MiB parsed on the loop") == 2  # one row per transport
+    assert "| HTTP `POST /v1/plan` | msgpack, binary JPEG |" in text
+    assert "| websocket `/v1/sessions/{id}/stream` | msgpack, binary JPEG |" in text
+    assert "The two transports side by side, step `inline_parse`" in text
+    assert "Websocket extensions the service agreed to: none" in text
+    assert "step `inline_parse`, HTTP `POST /v1/plan`, msgpack, binary JPEG:" in text  # the target names what it is for
+    assert overhead.STREAM_NOTE in text
     assert doc["command"] in text
 
 
@@ -73,6 +92,17 @@ def test_docs_are_written_only_by_a_full_run_with_write_docs(capsys):
     assert overhead.run_command(_args()) == 2
     assert "--json: required" in capsys.readouterr().err
     assert overhead.output_paths(_args("--write-docs")) == (overhead.DOCS_JSON, overhead.DOCS_MARKDOWN)
+
+
+def test_bad_transports_are_refused_with_their_names():
+    with pytest.raises(ValueError, match=r"transports: unknown \['grpc'\]"):
+        overhead.config_from_args(_args("--transports", "http,grpc", "--json", "/tmp/o.json"))
+    with pytest.raises(ValueError, match="once each"):
+        overhead.config_from_args(_args("--transports", "http,http", "--json", "/tmp/o.json"))
+    args = _args("--transports", "websocket", "--json", "/tmp/o.json")
+    cfg = overhead.config_from_args(args)
+    assert cfg.transports == ("websocket",)
+    assert overhead.command_line(args, cfg).endswith("--transports websocket --json /tmp/o.json")
 
 
 def test_bad_steps_are_refused_with_their_names():
@@ -102,10 +132,10 @@ def test_each_step_adds_to_the_one_before():
         assert changed == set(overhead.STEPS[i].settings), overhead.STEPS[i].key
 
 
-def _made_up_row(step: str, per_round_ms: list[float], cpu_ms: list[float]) -> dict:
+def _made_up_row(step: str, per_round_ms: list[float], cpu_ms: list[float], transport: str = "http") -> dict:
     request = {"client_ms": 0.0, "total_ms": 0.0, "model_ms": 10.0, "decode_ms": 0.0, "queue_ms": 0.0, "body_bytes": 1.0, "reply_bytes": 1.0}
     rounds = [[{**request, "client_ms": 10.0 + ms}] for ms in per_round_ms]
-    return overhead._row(next(s for s in overhead.STEPS if s.key == step), "jpeg", rounds, [0.5] * len(rounds), cpu_ms)
+    return overhead._row(next(s for s in overhead.STEPS if s.key == step), "jpeg", rounds, [0.5] * len(rounds), cpu_ms, transport)
 
 
 def test_a_change_inside_the_spread_is_within_noise():
@@ -128,3 +158,33 @@ def test_a_change_inside_the_spread_is_within_noise():
                               "config": {"threads": 0, "frames": 1, "rounds": 6}, "steps": [{"key": s.key, "label": s.label}
                               for s in overhead.STEPS[:3]], "rows": rows, "deltas": overhead._deltas(rows), "target": target}, "cmd")
     assert "within noise" in text and "**fail**" in text
+
+
+def test_the_transports_are_compared_round_by_round_on_the_last_step():
+    cpu = [30.0] * 6
+    rows = [
+        _made_up_row("reference", [3.0, 3.2, 2.9, 3.1, 3.0, 3.3], cpu),
+        _made_up_row("inline_parse", [1.4, 1.5, 1.3, 1.6, 1.4, 1.5], cpu),
+        _made_up_row("reference", [2.0, 2.1, 1.9, 2.2, 2.0, 2.1], cpu, "websocket"),
+        _made_up_row("inline_parse", [0.6, 0.7, 0.5, 0.7, 0.6, 0.7], [29.0] * 6, "websocket"),
+    ]
+    deltas = overhead._deltas(rows)
+    assert [(d["transport"], d["step"], d["vs"]) for d in deltas] == [
+        ("http", "inline_parse", "reference"), ("websocket", "inline_parse", "reference")]  # never across transports
+    (both,) = overhead._transports(rows)
+    assert both["step"] == "inline_parse"
+    assert both["http_pct"] == pytest.approx(14.5) and both["websocket_pct"] == pytest.approx(6.5)
+    assert both["http_verdict"] == "fail" and both["websocket_verdict"] == "pass"
+    assert both["delta_ms"] == pytest.approx(-0.8) and both["verdict"] == "lower" and both["cpu_verdict"] == "lower"
+    same = overhead._transports([rows[1], _made_up_row("inline_parse", [1.5, 1.4, 1.4, 1.5, 1.3, 1.6], cpu, "websocket")])
+    assert same[0]["verdict"] == "within noise"
+    assert overhead._transports(rows[:2]) == []  # one transport: nothing to compare
+    target = overhead._target(rows)
+    assert (target["transport"], target["step"], target["verdict"]) == ("http", "inline_parse", "fail")
+    assert overhead._target(rows[2:])["transport"] == "websocket"
+    text = overhead.markdown({"generated_at": "t", "duration_s": 1.0, "machine": {"cpus": 2, "platform": "p"},
+                              "config": {"threads": 0, "frames": 1, "rounds": 6, "transports": ["http", "websocket"]},
+                              "steps": [{"key": s.key, "label": s.label} for s in (overhead.STEPS[0], overhead.STEPS[-1])],
+                              "rows": rows, "deltas": deltas, "transports": [both], "websocket_extensions": [], "target": target}, "cmd")
+    assert "| msgpack, binary JPEG | 14.5 [" in text and "]: **fail** | 6.5 [" in text and "]: pass | -8.0 [" in text
+    assert text.count("Each step against the one before") == 2  # a table per transport
