@@ -14,6 +14,9 @@ import pytest
 from bench.report import RATIO_KEYS
 from bench.suite import SECTIONS
 
+# the whole suite at smoke size takes about 3 minutes of the 2 cores: make test-all runs it, make test leaves it out
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory, export_tiny):

@@ -378,8 +378,13 @@ def test_api_key(warp_model, client_factory):
 
 
 def test_two_sessions_share_a_batch_and_answer_as_alone(any_model, client_factory):
-    """Both temporal modes: in project mode the bev stage runs B x T frames in one call."""
-    client = client_factory(any_model.model_dir, max_batch_size=4, max_queue_delay_ms=300.0)
+    """Both temporal modes: in project mode the bev stage runs B x T frames in one call.
+
+    The batch is full at two frames, so it runs the moment the second arrives; the long delay
+    only keeps a starved event loop on a loaded machine from splitting it. Alone = batches of one.
+    """
+    client = client_factory(any_model.model_dir, max_batch_size=2, max_queue_delay_ms=5000.0)
+    alone = client_factory(any_model.model_dir, max_batch_size=1)
     fa, fb = drive(any_model.cfg, [0.0, 0.5], seed=8), drive(any_model.cfg, [0.0, 0.5], seed=9)
     cams = any_model.cameras
     together = []
@@ -390,7 +395,7 @@ def test_two_sessions_share_a_batch_and_answer_as_alone(any_model, client_factor
         assert [res["timing"]["batch_size"] for res in together[-1]] == [2, 2]
     for sid, frames, col in (("A2", fa, 0), ("B2", fb, 1)):
         for i in range(2):
-            res = client.post("/v1/plan", json={"frames": [frame_json(frames[i], cams, session_id=sid)]}).json()["results"][0]
+            res = alone.post("/v1/plan", json={"frames": [frame_json(frames[i], cams, session_id=sid)]}).json()["results"][0]
             assert res["timing"]["batch_size"] == 1
             np.testing.assert_allclose(res["final_waypoints"], together[i][col]["final_waypoints"], atol=1e-5)
             np.testing.assert_allclose(res["prior_waypoints"], together[i][col]["prior_waypoints"], atol=1e-5)
