@@ -313,8 +313,9 @@ def stateful_frame(work: Any, batch: int, run: Callable[..., dict[str, Any]], ar
         bev_rest = _tile({k: v for k, v in work.bev_feeds(0, np.zeros(0)).items() if k != "frustum"}, batch)
         cached = [arrays.put(c["bev"][0]) for c in work.cached]  # (E, Hb, Wb) each
     else:
-        placeholder = np.zeros_like(work.cached[0]["frustum"])
-        bev_rest = _tile({k: v for k, v in _bev_call(work, placeholder).items() if k != "frustum"}, batch)
+        # the bev call's other feeds do not depend on the frustum: any array of its shape names them
+        same_shape = np.zeros_like(work.cached[0]["frustum"])
+        bev_rest = _tile({k: v for k, v in _bev_call(work, same_shape).items() if k != "frustum"}, batch)
         cached = [arrays.put(c["frustum"][0]) for c in work.cached]  # (N, C, D, Wf) each
 
     def step() -> dict[str, np.ndarray]:

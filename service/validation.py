@@ -7,6 +7,7 @@ typed :class:`service.errors.ServiceError` naming the field, e.g.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import time
 from collections.abc import Callable, Iterable
@@ -409,9 +410,10 @@ def _content_fields(model: type[BaseModel]) -> tuple[str, ...]:
     return tuple(n for n in model.model_fields if n not in NOT_CONTENT)
 
 
-def _fast_digest_applies(frame: FrameBase) -> bool:
+@functools.cache  # per frame model, once: the schemas are fixed at import
+def _fast_digest_applies(frame_model: type[FrameBase]) -> bool:
     return (
-        _content_fields(type(frame)) == _FRAME_FIELDS
+        _content_fields(frame_model) == _FRAME_FIELDS
         and _content_fields(CameraInput) == _CAMERA_FIELDS
         and _content_fields(RawPixels) == _PIXELS_FIELDS
         and _content_fields(LoggedPose) == _POSE_FIELDS
@@ -426,7 +428,7 @@ def fast_frame_digest(frame: FrameBase) -> str:
     (strict floats, fixed lengths), so one conversion per list gives the same bytes. A
     frame model with fields other than the known ones takes the generic walk.
     """
-    if not _fast_digest_applies(frame):
+    if not _fast_digest_applies(type(frame)):
         return frame_digest(frame)
     h = hashlib.blake2b(digest_size=20)
     update = h.update
