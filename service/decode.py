@@ -129,8 +129,13 @@ def png_header(data: bytes, field: str) -> tuple[int, int, int, int]:
     return width, height, data[24], data[25]
 
 
-def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, field: str) -> np.ndarray:
-    """Decode JPEG or PNG bytes to uint8 RGB (H, W, 3) of exactly ``expected_hw``."""
+def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, field: str, out: np.ndarray | None = None) -> np.ndarray:
+    """Decode JPEG or PNG bytes to uint8 RGB (H, W, 3) of exactly ``expected_hw``.
+
+    With ``out`` (uint8, C-contiguous, ``expected_hw + (3,)``) the pixels are written
+    there (a JPEG decoded straight into it) and ``out`` is returned; after an error its
+    content is undefined.
+    """
     kind = image_format(data)
     if kind == "jpeg":
         try:
@@ -146,14 +151,14 @@ def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, fie
                 f"JPEG colour space {colorspace}; the model takes colour (YCbCr or RGB) images", field, code="bad_image"
             )
         try:
-            pixels = simplejpeg.decode_jpeg(data, colorspace="RGB")
+            pixels = simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out)
         except MemoryError:
             raise
         except Exception as exc:
             raise _undecodable("JPEG", exc, field) from None
         if pixels.shape != (height, width, 3):
             raise InvalidInput("undecodable JPEG: the header and the image disagree", field, code="bad_image")
-        return np.ascontiguousarray(pixels)
+        return np.ascontiguousarray(pixels) if out is None else out
     if kind == "png":
         width, height, depth, color = png_header(data, field)
         _check_size(width, height, expected_hw, max_pixels, field)
@@ -177,12 +182,22 @@ def decode_image(data: bytes, expected_hw: tuple[int, int], max_pixels: int, fie
             raise _undecodable("PNG", exc, field) from None
         if pixels.shape != (height, width, 3):
             raise InvalidInput("undecodable PNG: the header and the image disagree", field, code="bad_image")
-        return np.ascontiguousarray(pixels)
+        return _into(pixels, out)
     raise InvalidInput("image is neither JPEG nor PNG (checked by its first bytes)", field, code="bad_image")
 
 
-def raw_pixels(shape: list[int], data: bytes, expected_hw: tuple[int, int], max_pixels: int, field: str) -> np.ndarray:
-    """Raw uint8 RGB bytes of ``shape`` (H, W, 3) to an array, size-checked like an image."""
+def _into(pixels: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    if out is None:
+        return np.ascontiguousarray(pixels)
+    out[...] = pixels
+    return out
+
+
+def raw_pixels(
+    shape: list[int], data: bytes, expected_hw: tuple[int, int], max_pixels: int, field: str, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Raw uint8 RGB bytes of ``shape`` (H, W, 3) to an array, size-checked like an image (copied into ``out`` if given;
+    without it a read-only view of ``data``)."""
     height, width, channels = shape
     if channels != 3 or height <= 0 or width <= 0:
         raise InvalidInput(f"pixels.shape must be [height, width, 3], got {shape}", field + ".shape", code="bad_image")
@@ -191,4 +206,5 @@ def raw_pixels(shape: list[int], data: bytes, expected_hw: tuple[int, int], max_
         raise InvalidInput(
             f"pixels.data has {len(data)} bytes; shape {shape} needs {height * width * 3}", field + ".data", code="bad_image"
         )
-    return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+    pixels = np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+    return pixels if out is None else _into(pixels, out)

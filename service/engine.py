@@ -184,6 +184,7 @@ class Engine:
         self._wrap_yaw = self.manifest.can_bus_wrap_yaw
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
         self._thread: threading.Thread | None = None
+        self._running = 0  # batches the worker thread runs now (0 or 1); read by idle
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -202,10 +203,19 @@ class Engine:
     def queue_depth(self) -> int:
         return self._queue.qsize()
 
+    @property
+    def idle(self) -> bool:
+        """No batch running and none waiting: the cores onnxruntime uses are free (a hint; it may change at once)."""
+        return self._running == 0 and self._queue.empty()
+
     # ------------------------------------------------------------------ submission
 
-    async def submit(self, job: PlanJob, timeout_s: float) -> PlanOutput:
-        """Queue one job and wait for its batch; 503 when the queue is full."""
+    async def submit(self, job: PlanJob, timeout_s: float, while_queued: Callable[[], object] | None = None) -> PlanOutput:
+        """Queue one job and wait for its batch; 503 when the queue is full.
+
+        ``while_queued`` runs on the caller's thread once the job is queued, while the
+        engine thread runs it: work the result does not depend on, off its critical path.
+        """
         assert self._thread is not None, "engine not started"
         pending = _Pending(job)
         job.enqueued = time.perf_counter()
@@ -217,9 +227,17 @@ class Engine:
                 code="queue_full",
                 retry_after_s=self.retry_after_s,
             ) from None
+        result = asyncio.wrap_future(pending.future)
+        if while_queued is not None:
+            try:
+                while_queued()
+            except BaseException:
+                pending.future.cancel()  # a batch not yet started skips it; a running one answers nobody
+                raise
         try:
-            return await asyncio.wait_for(asyncio.wrap_future(pending.future), timeout_s)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(timeout_s):  # wakes this task straight from the result (wait_for adds a hop)
+                return await result
+        except TimeoutError:
             pending.future.cancel()
             raise Timeout(f"no result within {timeout_s:g} s") from None
 
@@ -243,7 +261,11 @@ class Engine:
                 batch.append(item)
             live = [p for p in batch if p.future.set_running_or_notify_cancel()]
             if live:
-                self._serve(live)
+                self._running = 1
+                try:
+                    self._serve(live)
+                finally:
+                    self._running = 0
             if stop:
                 return
 

@@ -34,7 +34,7 @@ import concurrent.futures
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence, TypeVar
 
 import numpy as np
 
@@ -62,12 +62,13 @@ from service.sessions import Admission, History, HistoryPolicy, Replay, SessionS
 from service.settings import Settings
 from service.store import open_store
 from service.types import BatchStats, CachedFrame, PlanJob, PlanOutput
-from service.validation import InputSpec, Prepared, PrepareOptions, join, prepare_frame
+from service.validation import CheckedCalibrations, InputSpec, Prepared, PrepareOptions, join, prepare_frame
 from service.watch import WatchHub
 
 if TYPE_CHECKING:
     from service.engine import Engine
 
+T = TypeVar("T")
 log = logging.getLogger("resworld.service")
 
 # (session id, frame, field prefix of the frame in the request: "frames[3]", or "" on a stream)
@@ -147,7 +148,13 @@ class PlanService:
         self.engine: Engine | None = None
         self.status = "loading"
         self.detail: str | None = None
-        self.prepare_options = PrepareOptions(vectorised_checks=settings.vectorised_checks, fast_digest=settings.fast_digest)
+        self.prepare_options = PrepareOptions(
+            vectorised_checks=settings.vectorised_checks,
+            fast_digest=settings.fast_digest,
+            digest_while_running=settings.digest_while_running,
+        )
+        # a session's calibration is checked once while it stays the same (None: every frame is checked)
+        self.calibrations = CheckedCalibrations(settings.calibration_cache_size) if settings.calibration_cache_size else None
         self.decode_pool = concurrent.futures.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="resworld-decode")
         self.model_ref = ModelRef(name=manifest.model_name, version=manifest.model_version, hash=manifest.model_hash)
         self.metrics.bind(
@@ -367,7 +374,10 @@ class PlanService:
         h, w = self.spec.image_hw
         if len(frames) * len(self.spec.cameras) * h * w <= self.settings.inline_decode_max_pixels:
             self.remaining(deadline)
-            prepared = [prepare_frame(frame, self.spec, field, map, self.prepare_options) for _, frame, field in frames]
+            cameras = self._inline_map if self._decode_helpers_pay(frames) else map
+            prepared = [
+                prepare_frame(frame, self.spec, field, cameras, self.prepare_options, self.calibrations) for _, frame, field in frames
+            ]
             if deadline - time.perf_counter() <= 0:
                 raise Timeout(
                     "decoding the request's images outlived the request deadline (request_timeout_s)", code="decode_timeout"
@@ -380,10 +390,51 @@ class PlanService:
                 "decoding the request's images outlived the request deadline (request_timeout_s)", code="decode_timeout"
             ) from None
 
+    def _decode_helpers_pay(self, frames: Sequence[FrameItem]) -> bool:
+        """Whether pool workers should help the loop decode ``frames`` inline: only with cores to spare (this the one
+        request in flight and the engine idle: under load a helper's wake-ups cost throughput, and frames decoded
+        sooner one by one make smaller batches) and encoded images to decode (raw pixels are a copy)."""
+        if self.settings.inline_decode_threads < 2 or self.engine is None or not self.engine.idle or self.gate.requests > 1:
+            return False
+        return any(cam.image is not None for _, frame, _ in frames for cam in frame.cameras.values())
+
+    def _inline_map(self, fn: Callable[[str], T], names: Iterable[str]) -> list[T]:
+        """``map(fn, names)`` on this thread with ``inline_decode_threads - 1`` decode-pool workers helping.
+
+        Every thread takes the next camera not yet taken until none is left; JPEG decoding
+        lets go of the GIL, so on an idle machine the cameras decode side by side. Waits
+        only for a helper that has begun (at most its last camera): one still queued
+        behind other work is withdrawn. The first error in camera order is raised.
+        """
+        items = list(names)
+        results: list[Any] = [None] * len(items)
+        errors: list[BaseException | None] = [None] * len(items)
+        todo = iter(range(len(items)))  # shared: each index is taken by one thread
+
+        def drain() -> None:
+            for k in todo:
+                try:
+                    results[k] = fn(items[k])
+                except BaseException as exc:  # re-raised below, in camera order
+                    errors[k] = exc
+
+        helpers = [self.decode_pool.submit(drain) for _ in range(self.settings.inline_decode_threads - 1)]
+        drain()
+        for helper in helpers:
+            if not helper.cancel():
+                helper.result()
+        for error in errors:
+            if error is not None:
+                raise error
+        return results
+
     def _prepare_all(self, frames: Sequence[FrameItem]) -> list[Prepared]:
         # runs off the decode pool (asyncio.to_thread) and fans the cameras out to it: a pool
         # worker that waited on its own pool could deadlock once every worker did
-        return [prepare_frame(frame, self.spec, field, self.decode_pool.map, self.prepare_options) for _, frame, field in frames]
+        return [
+            prepare_frame(frame, self.spec, field, self.decode_pool.map, self.prepare_options, self.calibrations)
+            for _, frame, field in frames
+        ]
 
     @staticmethod
     def _ordering(frames: Sequence[FrameItem], prepared: Sequence[Prepared]) -> dict[str, list[int]]:
@@ -413,7 +464,7 @@ class PlanService:
             last = history.last_timestamp
             for i in idx:
                 timestamp = prepared[i].frame.timestamp
-                replay = history.replay_of(timestamp, prepared[i].digest)
+                replay = history.replay_of(timestamp, lambda: prepared[i].digest)
                 if replay is not None:
                     replays[i] = replay
                     continue
@@ -445,7 +496,8 @@ class PlanService:
                 p, reset, field = prepared[i], frames[i][1].reset, frames[i][2]
                 admission = history.admit(p.frame, reset, self.policy)
                 job = PlanJob(p.frame, admission.history, want_heatmap=self.watch.watching(sid))
-                out = await engine.submit(job, self.remaining(deadline))
+                # the digest (needed only to commit, for a frame not checked as a re-send) while the engine runs
+                out = await engine.submit(job, self.remaining(deadline), while_queued=lambda: p.digest)
                 problem = out.non_finite()
                 if problem is not None:
                     raise InvalidInput(
@@ -459,6 +511,10 @@ class PlanService:
             if done:  # a session of replays only commits nothing
                 planned[sid], updates[sid] = done, history
 
+        if len(order) == 1:  # one session (every stream message): no task to start and join
+            ((sid, idx),) = order.items()
+            await run_session(sid, idx)
+            return planned, updates
         try:
             async with asyncio.TaskGroup() as group:
                 for sid, idx in order.items():

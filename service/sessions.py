@@ -174,10 +174,13 @@ class History:
     def nbytes(self) -> int:
         return sum(e.nbytes for e in self.entries)
 
-    def replay_of(self, timestamp: float, digest: str) -> Replay | None:
-        """The committed frame this one re-sends (same timestamp and content), if it is in the window."""
+    def replay_of(self, timestamp: float, digest: Callable[[], str]) -> Replay | None:
+        """The committed frame this one re-sends (same timestamp and content), if it is in the window.
+
+        ``digest`` gives the frame's digest; it is called only when a committed frame has this timestamp.
+        """
         for r in reversed(self.replays):
-            if r.timestamp == timestamp and r.digest == digest:
+            if r.timestamp == timestamp and r.digest == digest():
                 return r
         return None
 

@@ -100,12 +100,31 @@ class Settings(BaseSettings):
     fast_digest: bool = Field(
         True, description="compute a frame's replay digest from its known fields directly (the same value as the generic walk)"
     )
+    digest_while_running: bool = Field(
+        True,
+        description="compute a frame's replay digest while the engine runs it (a frame whose timestamp a committed one "
+        "has gets it first, to be recognised as a re-send); false: while decoding, before the run",
+    )
+    calibration_cache_size: int = Field(
+        256,
+        ge=0,
+        description="calibrations (all cameras of a frame, bit for bit) remembered as having passed the vectorised "
+        "checks, so the next frame with the same cameras skips them; about 2 KiB each (0: check every frame)",
+    )
     inline_decode_max_pixels: int = Field(
         600_000,
         ge=0,
         description="a request whose frames hold at most this many pixels (frames x cameras x height x width) is validated "
         "and decoded on the event loop, with no thread hop; larger ones fan their cameras out to the decode pool (0: always "
         "the pool). The default takes tiny frames (147 456 pixels each) inline and every official one (1 081 344) to the pool",
+    )
+    inline_decode_threads: int = Field(
+        2,
+        ge=1,
+        description="threads that decode the cameras of a request taken inline: the event loop and this many minus one "
+        "decode-pool workers, each taking the next camera left, for frames with JPEG or PNG images while the request is "
+        "the only one in flight and the engine is idle (raw pixels, other requests in flight or a busy engine: the event "
+        "loop alone, as helpers then cost throughput; 1: the event loop alone always)",
     )
     inline_parse_max_bytes_msgpack: int = Field(
         4 * 1024 * 1024,

@@ -7,8 +7,10 @@ typed :class:`service.errors.ServiceError` naming the field, e.g.
 
 from __future__ import annotations
 
+import collections
 import functools
 import hashlib
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -214,12 +216,13 @@ def prepare_camera(cam: CameraInput, spec: InputSpec, field: str) -> tuple[np.nd
     return pixels, k, c2e, post_rot, post_tran
 
 
-def decode_camera(cam: CameraInput, spec: InputSpec, field: str) -> np.ndarray:
-    """The camera's image as uint8 RGB (H, W, 3): a JPEG/PNG decoded, or raw pixels size-checked."""
+def decode_camera(cam: CameraInput, spec: InputSpec, field: str, out: np.ndarray | None = None) -> np.ndarray:
+    """The camera's image as uint8 RGB (H, W, 3): a JPEG/PNG decoded, or raw pixels size-checked (written into
+    ``out`` when given)."""
     if cam.image is not None:
-        return decode_image(cam.image, spec.image_hw, spec.max_pixels, join(field, "image"))
+        return decode_image(cam.image, spec.image_hw, spec.max_pixels, join(field, "image"), out)
     assert cam.pixels is not None, "schema guarantees image or pixels"
-    return raw_pixels(cam.pixels.shape, cam.pixels.data, spec.image_hw, spec.max_pixels, join(field, "pixels"))
+    return raw_pixels(cam.pixels.shape, cam.pixels.data, spec.image_hw, spec.max_pixels, join(field, "pixels"), out)
 
 
 # a computed quantity (a determinant, a product of matrices) passes the vectorised checks only
@@ -228,10 +231,14 @@ def decode_camera(cam: CameraInput, spec: InputSpec, field: str) -> np.ndarray:
 _INSIDE = 1e-9
 
 
+def _all(mask: np.ndarray) -> bool:
+    return bool(mask.all())  # the method: numpy's np.all wrapper costs as much again on these small arrays
+
+
 def _within(values: np.ndarray, low: float, high: float) -> bool:
     """Every value inside [low, high] by more than the rounding margin (NaN: False)."""
     pad = _INSIDE * max(abs(low), abs(high), 1.0)
-    return bool(np.all((values >= low + pad) & (values <= high - pad)))
+    return _all((values >= low + pad) & (values <= high - pad))
 
 
 _OFF_DIAGONAL = (np.array([0, 1, 2, 2]), np.array([1, 0, 0, 1]))
@@ -248,34 +255,34 @@ def plausible_cameras(calibration: tuple[np.ndarray, np.ndarray, np.ndarray, np.
     """
     r = spec.ranges
     k, c2e, post_rot, post_tran = calibration
-    if not (np.all(np.isfinite(k)) and np.all(np.isfinite(c2e))):
+    if not (_all(np.isfinite(k)) and _all(np.isfinite(c2e))):
         return False
     fx, fy, cx, cy = k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]
-    if not (np.all(fx > 0) and np.all(fy > 0)):
+    if not (_all(fx > 0) and _all(fy > 0)):
         return False
-    if not (np.all(np.abs(fx) <= r.max_focal_px) and np.all(np.abs(fy) <= r.max_focal_px)):
+    if not (_all(np.abs(fx) <= r.max_focal_px) and _all(np.abs(fy) <= r.max_focal_px)):
         return False
-    if not (np.all(np.abs(cx) <= r.max_abs_principal_px) and np.all(np.abs(cy) <= r.max_abs_principal_px)):
+    if not (_all(np.abs(cx) <= r.max_abs_principal_px) and _all(np.abs(cy) <= r.max_abs_principal_px)):
         return False
-    if not (np.all(np.abs(k[:, _OFF_DIAGONAL[0], _OFF_DIAGONAL[1]]) <= 1e-6) and np.all(np.abs(k[:, 2, 2] - 1.0) <= 1e-6)):
+    if not (_all(np.abs(k[:, _OFF_DIAGONAL[0], _OFF_DIAGONAL[1]]) <= 1e-6) and _all(np.abs(k[:, 2, 2] - 1.0) <= 1e-6)):
         return False
     # cam_to_ego: position, then rigidity (resworld.geometry.check_rigid, tolerance 1e-3)
-    if not np.all(np.abs(c2e[:, :3, 3]) <= r.max_abs_camera_offset_m):
+    if not _all(np.abs(c2e[:, :3, 3]) <= r.max_abs_camera_offset_m):
         return False
     tol = 1e-3 * (1.0 - 1e-6)
-    if not np.all(np.abs(c2e[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])) <= tol):
+    if not _all(np.abs(c2e[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])) <= tol):
         return False
     rot = c2e[:, :3, :3]
-    if not np.all(np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)) <= tol):
+    if not _all(np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)) <= tol):
         return False
-    if not np.all(np.abs(np.linalg.det(rot) - 1.0) <= tol):
+    if not _all(np.abs(np.linalg.det(rot) - 1.0) <= tol):
         return False
     # the image augmentation
-    if not np.all(np.abs(post_rot) <= r.max_abs_post_rot):
+    if not _all(np.abs(post_rot) <= r.max_abs_post_rot):
         return False
     if not _within(np.abs(np.linalg.det(post_rot)), r.min_abs_post_rot_det, r.max_abs_post_rot_det):
         return False
-    if not np.all(np.abs(post_tran) <= r.max_abs_post_tran_px):
+    if not _all(np.abs(post_tran) <= r.max_abs_post_tran_px):
         return False
     # the camera on the model's input image (check_input_intrinsics)
     aug = np.repeat(np.eye(3)[None], len(k), axis=0)
@@ -354,13 +361,29 @@ def check_can_bus_pose(
         )
 
 
-@dataclass(frozen=True, eq=False)
 class Prepared:
-    """One validated, decoded frame with its decode time and its content digest."""
+    """One validated, decoded frame with its decode time and its content digest.
 
-    frame: FrameInput
-    decode_ms: float
-    digest: str  # frame_digest: recognises a re-sent frame
+    The digest (:func:`frame_digest`: recognises a re-sent frame) is computed when it is
+    first read, once: the planner reads it before the run only for a frame whose
+    timestamp a committed one has, and otherwise while the engine runs the frame
+    (``PrepareOptions.digest_while_running``), off the request's critical path.
+    """
+
+    __slots__ = ("frame", "decode_ms", "_source", "_digest_of", "_digest")
+
+    def __init__(self, frame: FrameInput, decode_ms: float, source: FrameBase, digest_of: Callable[[FrameBase], str]):
+        self.frame = frame
+        self.decode_ms = decode_ms
+        self._source, self._digest_of = source, digest_of
+        self._digest: str | None = None
+
+    @property
+    def digest(self) -> str:
+        if self._digest is None:
+            self._digest = self._digest_of(self._source)
+            self._source = None  # the request's frame (its image bytes) is not kept past its digest
+        return self._digest
 
 
 # FrameBase fields that are not part of a frame's content (how it is addressed or answered)
@@ -497,10 +520,13 @@ class PrepareOptions:
         vectorised_checks: check the numbers of all cameras at once (:func:`plausible_cameras`),
             the per-camera checks only for a frame that does not pass them.
         fast_digest: :func:`fast_frame_digest` instead of the generic walk.
+        digest_while_running: leave the digest to its first read (:class:`Prepared`) instead of
+            computing it here, before the frame can be planned.
     """
 
     vectorised_checks: bool = True
     fast_digest: bool = True
+    digest_while_running: bool = True
 
 
 def stacked_calibration(frame: FrameBase, spec: InputSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -515,12 +541,46 @@ def stacked_calibration(frame: FrameBase, spec: InputSpec) -> tuple[np.ndarray, 
     )
 
 
+class CheckedCalibrations:
+    """The calibrations that passed :func:`plausible_cameras` lately, by the bytes of their stacked arrays.
+
+    A session's cameras rarely change from frame to frame, so a frame whose calibration
+    is bit for bit one of these skips the checks: the same arrays passed them before.
+    At most ``size`` are kept, the least recently seen forgotten first; shared by the
+    event loop and the decode pool (a lock).
+    """
+
+    def __init__(self, size: int):
+        self.size = size
+        self._known: collections.OrderedDict[bytes, None] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._known)
+
+    def plausible(self, calibration: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], spec: InputSpec) -> bool:
+        """:func:`plausible_cameras`, answered from the calibrations seen when this one is among them."""
+        key = b"".join(a.tobytes() for a in calibration)
+        with self._lock:
+            if key in self._known:
+                self._known.move_to_end(key)
+                return True
+        if not plausible_cameras(calibration, spec):
+            return False
+        with self._lock:
+            self._known[key] = None
+            while len(self._known) > self.size:
+                self._known.popitem(last=False)
+        return True
+
+
 def prepare_frame(
     frame: FrameBase,
     spec: InputSpec,
     field: str,
     map_cameras: Callable[[Callable[[str], tuple], Iterable[str]], Iterable[tuple]] = map,
     options: PrepareOptions = PrepareOptions(),
+    checked: CheckedCalibrations | None = None,
 ) -> Prepared:
     """Validate and decode one frame; returns it, its decode time in ms and its digest.
 
@@ -528,17 +588,24 @@ def prepare_frame(
     order (the service passes its decode pool's ``map`` to decode the cameras in
     parallel); an error is raised for the first camera in that order either way.
     ``options`` picks the fast or the reference implementation of each step; both
-    give the same frame, digest and errors.
+    give the same frame, digest and errors. ``checked`` (with the vectorised checks)
+    skips them for a calibration that passed them lately.
     """
     start = time.perf_counter()
     pose = check_frame(frame, spec, field)
     calibration = stacked_calibration(frame, spec) if options.vectorised_checks else None
-    if calibration is not None and plausible_cameras(calibration, spec):
-        # only the images are left to check: decoded in camera order, the first bad one named
-        def image(name: str) -> np.ndarray:
-            return decode_camera(frame.cameras[name], spec, join(field, f"cameras.{name}"))
+    plausible = plausible_cameras if checked is None else checked.plausible
+    if calibration is not None and plausible(calibration, spec):
+        # only the images are left to check: each decoded straight into its slot of the stack, the first bad one
+        # in camera order named
+        images = np.empty((len(spec.cameras), *spec.image_hw, 3), dtype=np.uint8)
+        slots = {name: images[i] for i, name in enumerate(spec.cameras)}
 
-        images = np.stack(list(map_cameras(image, spec.cameras)))
+        def image(name: str) -> np.ndarray:
+            return decode_camera(frame.cameras[name], spec, join(field, f"cameras.{name}"), slots[name])
+
+        for _ in map_cameras(image, spec.cameras):  # an error is raised in camera order
+            pass
         intrinsics, cam_to_ego, post_rot, post_tran = calibration
     else:
         def camera(name: str) -> tuple:
@@ -562,5 +629,8 @@ def prepare_frame(
         ego_to_global=pose,
         can_bus_row=can_bus_row(can_pose, status, spec.can_bus_rotation, logged),
     )
-    digest = fast_frame_digest(frame) if options.fast_digest else frame_digest(frame)
-    return Prepared(out, (time.perf_counter() - start) * 1e3, digest)
+    prepared = Prepared(out, 0.0, frame, fast_frame_digest if options.fast_digest else frame_digest)
+    if not options.digest_while_running:
+        _ = prepared.digest  # computed now, inside the decode time
+    prepared.decode_ms = (time.perf_counter() - start) * 1e3
+    return prepared

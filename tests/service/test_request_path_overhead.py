@@ -13,6 +13,7 @@ import base64
 import copy
 import io
 import json
+import time
 from pathlib import Path
 
 import msgpack
@@ -23,7 +24,7 @@ from PIL import Image
 from service import body as body_module
 from service.errors import ServiceError
 from service.schemas import PlanFrame, PlanRequest, StreamFrame
-from service.validation import InputSpec, PrepareOptions, fast_frame_digest, frame_digest, plausible_cameras, prepare_frame, stacked_calibration
+from service.validation import CheckedCalibrations, InputSpec, PrepareOptions, fast_frame_digest, frame_digest, plausible_cameras, prepare_frame, stacked_calibration
 
 CAMS = ("CAM_A", "CAM_B", "CAM_C")
 HW = (8, 12)
@@ -233,13 +234,16 @@ def _without_timing(reply: dict) -> dict:
 def test_the_shipped_and_the_reference_request_paths_answer_alike(client_factory):
     """The same frames through an app with every fast path on (the defaults) and one with all off: equal replies,
     equal replays of a re-sent frame, the same error for a bad frame."""
-    reference = {"vectorised_checks": False, "fast_digest": False, "inline_decode_max_pixels": 0,
-                 "inline_parse_max_bytes_msgpack": 256 * 1024}
-    apps = {"shipped": client_factory(SHIPPED), "reference": client_factory(SHIPPED, **reference)}
+    from bench.overhead import REFERENCE  # every fast path off: the first step of `resworld bench overhead`
+
+    apps = {"shipped": client_factory(SHIPPED), "reference": client_factory(SHIPPED, **REFERENCE)}
     requests = _world_requests(3, "same")
     bad = copy.deepcopy(requests[0])
     bad["frames"][0]["cameras"]["CAM_BACK"]["image"] = b"\xff\xd8\xff not a jpeg"
     bad["frames"][0]["session_id"] = "bad"
+    # the last frame's timestamp with other content: not a re-send but a stale frame (409)
+    other = copy.deepcopy(requests[-1])
+    other["frames"][0]["command"] = "right" if other["frames"][0]["command"] != "right" else "left"
     replies: dict[str, list] = {name: [] for name in apps}
     headers = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
     for name, client in apps.items():
@@ -247,8 +251,196 @@ def test_the_shipped_and_the_reference_request_paths_answer_alike(client_factory
             r = client.post("/v1/plan", content=msgpack.packb(req, use_bin_type=True), headers=headers)
             assert r.status_code == 200, r.text
             replies[name].append(_without_timing(msgpack.unpackb(r.content)))
-        r = client.post("/v1/plan", content=msgpack.packb(bad, use_bin_type=True), headers=headers)
-        replies[name].append((r.status_code, r.json()))
-    assert replies["shipped"][-2]["results"][0]["replay"] is True
+        for req in (other, bad):
+            r = client.post("/v1/plan", content=msgpack.packb(req, use_bin_type=True), headers=headers)
+            replies[name].append((r.status_code, r.json()))
+    assert replies["shipped"][-3]["results"][0]["replay"] is True
+    assert replies["shipped"][-2][0] == 409
     assert replies["shipped"][-1][0] == 422 and replies["shipped"][-1][1]["error"]["field"] == "frames[0].cameras.CAM_BACK.image"
     assert replies["shipped"] == replies["reference"]
+
+
+# --------------------------------------------------------------------------- the digest while the engine runs
+
+
+def test_the_digest_is_left_to_its_first_read_and_equals_the_one_computed_while_decoding(monkeypatch):
+    from service import validation
+
+    calls = []
+    real = validation.fast_frame_digest
+    monkeypatch.setattr(validation, "fast_frame_digest", lambda f: calls.append(f) or real(f))
+    late = prepare_frame(parsed(frame()), SPEC, "frames[0]", options=PrepareOptions(digest_while_running=True))
+    assert calls == []  # not computed while decoding
+    now = prepare_frame(parsed(frame()), SPEC, "frames[0]", options=PrepareOptions(digest_while_running=False))
+    assert len(calls) == 1
+    assert late.digest == now.digest == frame_digest(parsed(frame()))
+    assert late.digest == now.digest and len(calls) == 2  # computed once, on the first read
+
+
+def test_work_given_to_the_engine_runs_while_the_job_is_queued_and_an_error_in_it_cancels_the_job():
+    from resworld_runtime.loader import RuntimeOptions, load_model
+    from service.engine import Engine, PlanJob
+
+    engine = Engine(load_model(SHIPPED, RuntimeOptions(intra_op_threads=1)), max_batch_size=1)
+    engine.start()
+    assert engine.idle  # started, nothing to do yet
+    try:
+        job = lambda t: PlanJob(engine.dummy_frame(t), [None] * (engine.num_frames - 1))  # noqa: E731
+        alone = asyncio.run(engine.submit(job(0.0), 30.0))
+        seen = []
+
+        async def beside():
+            return await engine.submit(job(0.0), 30.0, while_queued=lambda: seen.append(engine.queue_depth))
+
+        out = asyncio.run(beside())
+        assert len(seen) == 1  # ran once, after the job was queued (it may already have been taken)
+        assert np.array_equal(out.final_trajectory, alone.final_trajectory)
+
+        def broken():
+            raise RuntimeError("while queued")
+
+        with pytest.raises(RuntimeError, match="while queued"):
+            asyncio.run(engine.submit(job(1.0), 30.0, while_queued=broken))
+        again = asyncio.run(engine.submit(job(0.0), 30.0))  # the engine goes on
+        assert np.array_equal(again.final_trajectory, alone.final_trajectory)
+    finally:
+        engine.stop()
+    assert engine.idle  # stopped: nothing queued, nothing running
+
+
+# --------------------------------------------------------------------------- cameras decoded by two threads
+
+
+def _planner(**settings):
+    from resworld_runtime.manifest import Manifest
+    from service.planner import PlanService
+    from service.settings import Settings
+
+    return PlanService(Settings(model_dir=SHIPPED, **settings), Manifest.load(SHIPPED, verify=False))
+
+
+def test_cameras_decoded_by_the_loop_and_a_helper_are_those_decoded_in_order():
+    planner = _planner(inline_decode_threads=2)
+    try:
+        decoded = []
+        out = planner._inline_map(lambda name: decoded.append(name) or name.lower(), list(CAMS) * 4)
+        assert out == [c.lower() for c in CAMS] * 4 and sorted(decoded) == sorted(list(CAMS) * 4)  # each once, in order
+
+        def fail_some(name: str) -> str:
+            if name in ("CAM_B", "CAM_C"):
+                raise ValueError(name)
+            return name
+
+        for _ in range(20):  # whichever thread meets which camera first: the first in camera order is raised
+            with pytest.raises(ValueError, match="CAM_B"):
+                planner._inline_map(fail_some, CAMS)
+    finally:
+        planner.close()
+
+
+def _raw_frame() -> dict:
+    f = frame()
+    pixels = {"shape": [*HW, 3], "dtype": "uint8", "data": base64.b64encode(bytes(HW[0] * HW[1] * 3)).decode()}
+    for c in f["cameras"].values():
+        del c["image"]
+        c["pixels"] = pixels
+    return f
+
+
+def test_helpers_decode_only_encoded_images_and_only_while_the_engine_is_idle():
+    from types import SimpleNamespace
+
+    jpeg = [("s", PlanFrame.model_validate(_world_requests(1, "s")[0]["frames"][0]), "frames[0]")]
+    raw = [("s", parsed(_raw_frame()), "frames[0]")]
+    planner, alone = _planner(inline_decode_threads=2), _planner(inline_decode_threads=1)
+    try:
+        assert not planner._decode_helpers_pay(jpeg)  # no engine yet
+        planner.engine = alone.engine = SimpleNamespace(idle=True)
+        assert planner._decode_helpers_pay(jpeg)
+        assert not planner._decode_helpers_pay(raw)  # raw pixels are a copy: the loop alone
+        assert not alone._decode_helpers_pay(jpeg)
+        planner.engine = SimpleNamespace(idle=False)  # a batch running: the cores are taken
+        assert not planner._decode_helpers_pay(jpeg)
+        planner.engine = SimpleNamespace(idle=True)
+        with planner.gate.admit(), planner.gate.admit():  # another request in flight beside this one
+            assert not planner._decode_helpers_pay(jpeg)
+        with planner.gate.admit():  # this one alone
+            assert planner._decode_helpers_pay(jpeg)
+    finally:
+        planner.engine = alone.engine = None
+        planner.close()
+        alone.close()
+
+
+def test_an_inline_frame_decoded_by_two_threads_equals_one_decoded_by_the_loop_alone():
+    f = PlanFrame.model_validate(_world_requests(1, "s")[0]["frames"][0])
+    planners = {n: _planner(inline_decode_threads=n) for n in (1, 2)}
+    try:
+        got = {n: asyncio.run(p._decode([("s", f, "frames[0]")], time.perf_counter() + 30.0))[0] for n, p in planners.items()}
+    finally:
+        for p in planners.values():
+            p.close()
+    assert got[1].frame.images.tobytes() == got[2].frame.images.tobytes()
+    assert got[1].digest == got[2].digest
+
+
+# --------------------------------------------------------------------------- a calibration checked once
+
+
+def test_a_calibration_that_passed_is_not_checked_again_until_a_bit_of_it_changes(monkeypatch):
+    from service import validation
+
+    checks = []
+    real = validation.plausible_cameras
+    monkeypatch.setattr(validation, "plausible_cameras", lambda c, s: checks.append(1) or real(c, s))
+    checked = CheckedCalibrations(2)
+    prepare = lambda f: prepare_frame(parsed(f), SPEC, "frames[0]", options=FAST, checked=checked)  # noqa: E731
+    first = prepare(frame())
+    assert len(checks) == 1 and len(checked) == 1
+    second = prepare(frame(timestamp=2.0))  # the same cameras
+    assert len(checks) == 1
+    assert second.frame.intrinsics.tobytes() == first.frame.intrinsics.tobytes()
+    assert second.frame.intrinsics is not first.frame.intrinsics  # every frame its own arrays
+    signed = cam(frame(), "CAM_A", post_tran=[0.5, -0.25, -0.0])  # equal as numbers, not bit for bit
+    prepare(signed)
+    assert len(checks) == 2 and len(checked) == 2
+    prepare(cam(frame(), "CAM_B", post_tran=[0.5, -0.5, 0.0]))
+    assert len(checks) == 3 and len(checked) == 2  # bounded: the oldest is forgotten
+    prepare(frame())
+    assert len(checks) == 4
+
+
+def test_a_bad_calibration_is_never_remembered_and_gets_its_error_every_time():
+    checked = CheckedCalibrations(8)
+    for name, f in bad_frames().items():
+        for _ in range(2):
+            try:
+                prepare_frame(parsed(f), SPEC, "frames[0]", options=FAST, checked=checked)
+            except ServiceError as exc:
+                got = ("error", exc.code, exc.field, exc.message, exc.status)
+            else:
+                got = None
+            assert got == outcome(f, REFERENCE), name
+    # the only calibration remembered is the good one the bad images came with
+    assert len(checked) == 1
+    assert checked.plausible(stacked_calibration(parsed(frame()), SPEC), SPEC)
+
+
+# --------------------------------------------------------------------------- decoding into the stack
+
+
+@pytest.mark.parametrize("kind", ["jpeg", "png", "raw"])
+def test_an_image_decoded_into_its_slot_equals_one_decoded_on_its_own(kind):
+    from service.decode import decode_image, raw_pixels
+
+    pixels = np.random.default_rng(3).integers(0, 255, (*HW, 3), dtype=np.uint8)
+    out = np.full((*HW, 3), 7, np.uint8)
+    if kind == "raw":
+        alone = raw_pixels([*HW, 3], pixels.tobytes(), HW, 10_000, "f")
+        into = raw_pixels([*HW, 3], pixels.tobytes(), HW, 10_000, "f", out)
+    else:
+        buf = io.BytesIO()
+        Image.fromarray(pixels).save(buf, format=kind.upper(), **({"quality": 90} if kind == "jpeg" else {}))
+        alone = decode_image(buf.getvalue(), HW, 10_000, "f")
+        into = decode_image(buf.getvalue(), HW, 10_000, "f", out)
+    assert into is out and np.array_equal(out, alone)

@@ -272,9 +272,9 @@ def test_replay_window_is_bounded_and_cleared_by_a_reset():
     for i, t in enumerate([0.0, 0.5, 1.0]):
         h = h.with_frame(h.admit(frame_at(t), False, policy), cached(t), policy)
         h = h.with_replay(Replay(t, f"d{i}", f"result {i}"), policy)
-    assert h.replay_of(0.0, "d0") is None  # fell out of the window
-    assert h.replay_of(1.0, "d2").result == "result 2"
-    assert h.replay_of(1.0, "other") is None  # same time, other content: not a replay
+    assert h.replay_of(0.0, lambda: "d0") is None  # fell out of the window
+    assert h.replay_of(1.0, lambda: "d2").result == "result 2"
+    assert h.replay_of(1.0, lambda: "other") is None  # same time, other content: not a replay
     h = h.with_frame(h.admit(frame_at(5.0), True, policy), cached(5.0), policy)
     assert h.replays == ()
 
