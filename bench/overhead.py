@@ -66,13 +66,17 @@ class Step:
 
 
 # each step switches one more fast path on; the last one is the shipped defaults (service/settings.py)
-REFERENCE = {"vectorised_checks": False, "fast_digest": False, "inline_decode_max_pixels": 0, "inline_parse_max_bytes_msgpack": 256 * 1024}
+REFERENCE = {"vectorised_checks": False, "fast_digest": False, "inline_decode_max_pixels": 0, "inline_parse_max_bytes_msgpack": 256 * 1024,
+             "digest_while_running": False, "inline_decode_threads": 1, "calibration_cache_size": 0}
 STEPS: tuple[Step, ...] = (
     Step("reference", "reference path (per-camera checks, generic digest, decode pool, msgpack over 256 KiB parsed off the loop)", {}),
     Step("vectorised_checks", "+ vectorised camera checks", {"vectorised_checks": True}),
     Step("fast_digest", "+ direct replay digest", {"fast_digest": True}),
     Step("inline_decode", "+ decode on the event loop (no thread hops)", {"inline_decode_max_pixels": 600_000}),
-    Step("inline_parse", "+ msgpack up to 4 MiB parsed on the loop (= shipped defaults)", {"inline_parse_max_bytes_msgpack": 4 * 1024 * 1024}),
+    Step("inline_parse", "+ msgpack up to 4 MiB parsed on the loop", {"inline_parse_max_bytes_msgpack": 4 * 1024 * 1024}),
+    Step("digest_while_running", "+ replay digest while the engine runs", {"digest_while_running": True}),
+    Step("inline_decode_threads", "+ two threads decode an inline frame's cameras", {"inline_decode_threads": 2}),
+    Step("calibration_cache", "+ a calibration seen lately is not checked again (= shipped defaults)", {"calibration_cache_size": 256}),
 )
 IMAGE_FORMATS = {"jpeg": "msgpack, binary JPEG", "raw": "msgpack, raw pixels"}
 TRANSPORTS = {
@@ -325,6 +329,7 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
         "transports": _transports(rows),
         "websocket_extensions": extensions,
         "target": _target(rows),
+        "targets": _targets(rows),
     }
 
 
@@ -378,6 +383,8 @@ def _row(
         "overhead_pct_ci": _ci(per_round_pct),
         "overhead_pct_per_round": per_round_pct.tolist(),
         "overhead_ms_per_round": per_round_ms.tolist(),
+        "client_ms_per_round": [_med(col("client_ms", rows)) for rows in rounds],
+        "model_ms_per_round": [_med(col("model_ms", rows)) for rows in rounds],
         "http_floor_ms": _med(floors),
         "server_cpu_ms": _med(cpu_ms) if cpu_ms else None,
         "server_cpu_ms_ci": _ci(np.asarray(cpu_ms)) if cpu_ms else None,
@@ -400,7 +407,7 @@ def verdict(ci: list[float] | None, better_below: float = 0.0) -> str | None:
 
 def _paired(before: dict[str, Any], after: dict[str, Any], key: str) -> tuple[float | None, list[float] | None]:
     """Median and interval of the per-round difference ``after - before`` of ``key`` (rounds paired)."""
-    a, b = after[f"{key}_per_round"], before[f"{key}_per_round"]
+    a, b = after.get(f"{key}_per_round", []), before.get(f"{key}_per_round", [])
     n = min(len(a), len(b))
     if n == 0:
         return None, None
@@ -418,9 +425,13 @@ def _deltas(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for before, after in pairs:
             delta, ci = _paired(before, after, "overhead_ms")
             cpu_delta, cpu_ci = _paired(before, after, "server_cpu_ms")
+            model_delta, model_ci = _paired(before, after, "model_ms")
+            client_delta, client_ci = _paired(before, after, "client_ms")
             out.append({"step": after["step"], "vs": before["step"], "image_format": image_format, "transport": transport,
                         "delta_ms": delta, "delta_ms_ci": ci, "verdict": verdict(ci), "cpu_delta_ms": cpu_delta,
-                        "cpu_delta_ms_ci": cpu_ci, "cpu_verdict": verdict(cpu_ci)})
+                        "cpu_delta_ms_ci": cpu_ci, "cpu_verdict": verdict(cpu_ci), "model_delta_ms": model_delta,
+                        "model_delta_ms_ci": model_ci, "model_verdict": verdict(model_ci), "client_delta_ms": client_delta,
+                        "client_delta_ms_ci": client_ci, "client_verdict": verdict(client_ci)})
     return out
 
 
@@ -465,6 +476,17 @@ def _target(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "ci95": ci, "target": f"<= {TARGET_PCT:g} %", "verdict": _target_verdict(ci)}
 
 
+def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The DESIGN target on the last step measured over every transport and image format, lowest overhead first."""
+    last: dict[tuple[str, str], dict[str, Any]] = {}
+    for r in rows:  # rows run through the steps in order: the last one stays
+        last[(r.get("transport", "http"), r["image_format"])] = r
+    out = [{"step": r["step"], "transport": t, "image_format": f, "overhead_ms": r["overhead_ms"], "model_ms": r["model_ms"],
+            "value_pct": r["overhead_pct"], "ci95": r["overhead_pct_ci"], "verdict": _target_verdict(r["overhead_pct_ci"])}
+           for (t, f), r in last.items()]
+    return sorted(out, key=lambda x: x["value_pct"])
+
+
 # --------------------------------------------------------------------------- the page
 
 
@@ -491,6 +513,20 @@ STEP_NOTES = {
     "machine. Larger requests (every official frame) still decode their cameras in parallel on the pool",
     "inline_parse": "msgpack bodies up to `inline_parse_max_bytes_msgpack` are parsed on the loop (binary images are a "
     "copy, not a decode); it changes only bodies over 256 KiB, here the raw-pixel ones (430 KiB)",
+    "digest_while_running": "the replay digest (hashing the frame's image bytes: 58 KB of JPEG, 442 KB of raw pixels) is "
+    "computed on the event loop while the engine thread runs the frame, instead of before the frame is queued; a frame "
+    "whose timestamp a committed one has still gets it first, to be recognised as a re-send (`Prepared.digest`, "
+    "`Engine.submit(while_queued=...)`). The hashing shares the cores with onnxruntime, so part of what it saves can "
+    "show as a longer model time instead; the model and client columns of the step tables are the check (in a full run "
+    "they are mostly within noise: the model's time varies between rounds by more than a step changes it)",
+    "inline_decode_threads": "an inline frame's JPEG (or PNG) cameras are decoded by the event loop and one decode-pool "
+    "worker side by side, each taking the next camera left, every image straight into its slot of the batch's array "
+    "(simplejpeg lets go of the GIL while it decodes), when the request is the only one in flight and the engine is "
+    "idle; raw pixels stay with the loop alone (a copy), and so does every frame under load, where a helper cost "
+    "throughput (docs/architecture.md)",
+    "calibration_cache": "a frame whose cameras' calibration is bit for bit one of the last 256 that passed the "
+    "vectorised checks skips them (`service.validation.CheckedCalibrations`): a session's cameras rarely change, so "
+    "after its first frame only the pose, the images and the rest are checked",
 }
 
 
@@ -552,13 +588,19 @@ def markdown(doc: dict[str, Any], command: str) -> str:
         if not mine:
             continue
         lines += ["", f"Each step against the one before (and the last against the reference), {TRANSPORTS[transport]}: "
-                  "the paired per-round change of overhead ms (wall clock) and of server CPU ms; an interval that holds 0 "
-                  "is within noise:", "",
-                  "| step | vs | encoding | overhead change ms [95 %] | verdict | server CPU change ms [95 %] | verdict |",
-                  "|---|---|---|---|---|---|---|"]
+                  "the paired per-round change of overhead ms (wall clock), of the model's time and of the client's "
+                  "latency (a step that moves work beside the model run can lengthen the model's time, which hides "
+                  "that part of its cost from the overhead; the client's latency shows it), and of server CPU ms; an "
+                  "interval that holds 0 is within noise:", "",
+                  "| step | vs | encoding | overhead change ms [95 %] | verdict | model change ms [95 %] "
+                  "| client change ms [95 %] | verdict | server CPU change ms [95 %] | verdict |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for d in mine:
             lines.append(f"| {d['step']} | {d['vs']} | {IMAGE_FORMATS[d['image_format']]} | {_f(d['delta_ms'], '+.2f')} "
-                         f"{_interval(d['delta_ms_ci'])} | {d['verdict'] or '-'} | {_f(d.get('cpu_delta_ms'), '+.2f')} "
+                         f"{_interval(d['delta_ms_ci'])} | {d['verdict'] or '-'} "
+                         f"| {_f(d.get('model_delta_ms'), '+.2f')} {_interval(d.get('model_delta_ms_ci'))} "
+                         f"| {_f(d.get('client_delta_ms'), '+.2f')} {_interval(d.get('client_delta_ms_ci'))} "
+                         f"| {d.get('client_verdict') or '-'} | {_f(d.get('cpu_delta_ms'), '+.2f')} "
                          f"{_interval(d.get('cpu_delta_ms_ci'))} | {d.get('cpu_verdict') or '-'} |")
     shown = {"pass": "pass", "fail": "**fail**", "within noise": "within noise", None: "-"}
     if doc.get("transports"):
@@ -581,12 +623,19 @@ def markdown(doc: dict[str, Any], command: str) -> str:
               f"`{t['step']}`, {TRANSPORTS[t.get('transport', 'http')]}, {IMAGE_FORMATS[t['image_format']]}: "
               f"{_f(t['value_pct'], '.1f')} % {_interval(t['ci95'], '.1f')}: {shown[t['verdict']]}. The overhead is close to "
               "a fixed cost per frame, so the share depends on how fast the model runs on the machine: the same code is "
-              "a smaller share where the model is slower.",
-              "", "What each step changes:", ""]
+              "a smaller share where the model is slower."]
+    if len(doc.get("targets") or []) > 1:
+        lines += ["", f"The target on every path, step `{doc['targets'][0]['step']}` (lowest overhead first):", "",
+                  "| transport | encoding | overhead ms | model ms | overhead % [95 %] | target |", "|---|---|---|---|---|---|"]
+        for x in doc["targets"]:
+            lines.append(f"| {TRANSPORTS[x['transport']]} | {IMAGE_FORMATS[x['image_format']]} | {_f(x['overhead_ms'])} "
+                         f"| {_f(x['model_ms'])} | {_f(x['value_pct'], '.1f')} {_interval(x['ci95'], '.1f')} "
+                         f"| {TARGET_PCT:g} %: {shown[x['verdict']]} |")
+    lines += ["", "What each step changes:", ""]
     for key, note in STEP_NOTES.items():
         if key in labels:
             lines.append(f"- `{key}` ({labels[key]}): {note}.")
-    lines += ["", PROFILE_NOTE]
+    lines += ["", PROFILE_NOTE, "", TIMELINE_NOTE]
     if "websocket" in transports:
         lines += ["", STREAM_NOTE]
     return "\n".join(lines) + "\n"
@@ -612,6 +661,22 @@ PROFILE_NOTE = (
 
 
 # the websocket path's per-message cost, profiled on a real server (see the route's docstring, service/routes/stream.py)
+TIMELINE_NOTE = (
+    "Where a shipped frame's time goes now (tiny, the websocket stream, one frame at a time, 96 frames into one server, "
+    "`time.perf_counter` marks around each stage inside it, medians of the last 36; the machine otherwise idle, model "
+    "23.2 ms for raw pixels and 26.1 ms for JPEG). Raw pixels, 2.55 ms in all: parsing the message 0.19 ms, the checks "
+    "and the pixel copies 0.40, session lock, order and admission 0.11, the hand-over to the engine thread 0.14 and "
+    "back 0.20, the finiteness check and the new history 0.09, the commit with the reply's models 0.22, the replies' "
+    "bookkeeping and metrics 0.08, encoding 0.05, sending 0.09: 1.57 ms in the server, about 1.0 ms in the websocket "
+    "exchange and the client. JPEG, 3.26 ms in all: the same path with 1.26 ms for the checks and six decodes (two "
+    "threads) and a 58 KB message, which leaves about 0.6 ms to the exchange. What is left is fixed per frame and "
+    "spread thin: the two thread hand-overs (0.34 ms, a wake-up of a sleeping thread each way; inference never runs on "
+    "the event loop), the exchange of a 442 KB message, and some ten Python stages of 0.05 to 0.2 ms each, slower than "
+    "the same code timed alone (the vectorised checks: 0.12 ms alone, 0.37 ms inside the server, just after "
+    "onnxruntime ran). The parse and the per-camera copies (0.19 + 0.40 ms for raw pixels) are what a frame format carrying the "
+    "six cameras' pixels as one block would cut."
+)
+
 STREAM_NOTE = (
     "The websocket stream under the same profiler (tiny, msgpack + JPEG, one frame at a time, shipped defaults, "
     "`py-spy record --threads --idle` on the server for 12 s, the same loaded machine). It used to cost more than HTTP: "
@@ -730,7 +795,8 @@ def run_command(args: argparse.Namespace) -> int:
     for c in doc["transports"]:
         log(f"{c['step']} {c['image_format']}: http {c['http_pct']:.1f} %, websocket {c['websocket_pct']:.1f} %, "
             f"websocket - http {c['delta_pct']:+.1f} points {_interval(c['delta_pct_ci'], '.1f')} -> {c['verdict']}")
-    log(f"target {t['target']} ({t['transport']}, {t['image_format']}): {t['value_pct']:.1f} % {_interval(t['ci95'], '.1f')} -> {t['verdict']}")
+    for x in doc["targets"]:
+        log(f"target {t['target']} ({x['transport']}, {x['image_format']}): {x['value_pct']:.1f} % {_interval(x['ci95'], '.1f')} -> {x['verdict']}")
     print(f"wrote {json_path} and the {SECTION!r} section of {page}", file=sys.stderr)
     return 0
 

@@ -18,6 +18,7 @@ import pytest
 from bench import cli, overhead
 
 SHIPPED = Path(__file__).resolve().parents[2] / "weights" / "tiny-export"
+LAST = overhead.STEPS[-1].key  # the shipped defaults
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def smoke(tmp_path_factory):
     json_path = out / "overhead.json"
     page = out / "BENCHMARKS.md"
     page.write_text("# Benchmarks\n\nkept text\n")
-    code = main(["bench", "overhead", "--smoke", "--quiet", "--model-dir", str(SHIPPED), "--steps", "inline_parse", "--image-formats", "jpeg",
+    code = main(["bench", "overhead", "--smoke", "--quiet", "--model-dir", str(SHIPPED), "--steps", LAST, "--image-formats", "jpeg",
                  "--json", str(json_path), "--markdown", str(page)])
     return code, json.loads(json_path.read_text()), page.read_text()
 
@@ -37,11 +38,11 @@ def test_the_run_writes_its_json(smoke):
     code, doc, _ = smoke
     assert code == 0
     assert doc["smoke"] is True
-    assert [s["key"] for s in doc["steps"]] == ["inline_parse"]
+    assert [s["key"] for s in doc["steps"]] == [LAST]
     assert doc["steps"][0]["settings"] == overhead.step_settings(len(overhead.STEPS) - 1)
     assert doc["config"]["transports"] == ["http", "websocket"]
     assert [(r["step"], r["image_format"], r["transport"]) for r in doc["rows"]] == [
-        ("inline_parse", "jpeg", "http"), ("inline_parse", "jpeg", "websocket")]
+        (LAST, "jpeg", "http"), (LAST, "jpeg", "websocket")]
     for r in doc["rows"]:
         assert r["rounds"] == 2 and r["requests"] == 4
         for key in ("client_ms", "server_total_ms", "model_ms", "decode_ms", "overhead_ms", "overhead_pct", "http_floor_ms"):
@@ -51,14 +52,14 @@ def test_the_run_writes_its_json(smoke):
         assert r["overhead_pct_ci"] is None  # fewer than 3 rounds: no interval
     assert doc["deltas"] == []
     (both,) = doc["transports"]
-    assert (both["step"], both["image_format"]) == ("inline_parse", "jpeg")
+    assert (both["step"], both["image_format"]) == (LAST, "jpeg")
     http, ws = doc["rows"]
     assert (both["http_pct"], both["websocket_pct"]) == (http["overhead_pct"], ws["overhead_pct"])
     assert both["delta_pct"] == pytest.approx(
         float(np.median(np.array(ws["overhead_pct_per_round"]) - np.array(http["overhead_pct_per_round"]))))
     assert both["verdict"] is None  # 2 rounds: no interval
     assert doc["websocket_extensions"] == []  # the service declines permessage-deflate (service/cli.py)
-    assert doc["target"]["step"] == "inline_parse" and doc["target"]["verdict"] is None
+    assert doc["target"]["step"] == LAST and doc["target"]["verdict"] is None
     assert doc["target"]["transport"] == "http"
     assert doc["command"].startswith("resworld bench overhead --smoke ")
 
@@ -68,12 +69,12 @@ def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
     assert text.startswith("# Benchmarks\n\nkept text\n")
     assert "<!-- run: overhead -->" in text and "<!-- end run: overhead -->" in text
     assert "## Service overhead, step by step" in text and "Smoke run" in text
-    assert text.count("| + msgpack up to 4 MiB parsed on the loop") == 2  # one row per transport
+    assert text.count(f"| {overhead.STEPS[-1].label} |") == 2  # one row per transport
     assert "| HTTP `POST /v1/plan` | msgpack, binary JPEG |" in text
     assert "| websocket `/v1/sessions/{id}/stream` | msgpack, binary JPEG |" in text
-    assert "The two transports side by side, step `inline_parse`" in text
+    assert f"The two transports side by side, step `{LAST}`" in text
     assert "Websocket extensions the service agreed to: none" in text
-    assert "step `inline_parse`, HTTP `POST /v1/plan`, msgpack, binary JPEG:" in text  # the target names what it is for
+    assert f"step `{LAST}`, HTTP `POST /v1/plan`, msgpack, binary JPEG:" in text  # the target names what it is for
     assert overhead.STREAM_NOTE in text
     assert doc["command"] in text
 
@@ -152,6 +153,10 @@ def test_a_change_inside_the_spread_is_within_noise():
     assert deltas[("vectorised_checks", "reference")]["cpu_verdict"] == "within noise"
     assert deltas[("fast_digest", "vectorised_checks")]["cpu_verdict"] == "lower"
     assert rows[2]["server_cpu_ms"] == pytest.approx(29.3)
+    # the model's time is the same in every made-up round: the client's latency changes as the overhead does
+    assert deltas[("vectorised_checks", "reference")]["model_delta_ms"] == 0.0
+    assert deltas[("vectorised_checks", "reference")]["client_delta_ms"] == deltas[("vectorised_checks", "reference")]["delta_ms"]
+    assert deltas[("vectorised_checks", "reference")]["client_verdict"] == "lower"
     target = overhead._target(rows)
     assert target["step"] == "fast_digest" and target["verdict"] == "fail"  # ~20 % against <= 10 %
     text = overhead.markdown({"generated_at": "t", "duration_s": 1.0, "machine": {"cpus": 2, "platform": "p"},
@@ -182,9 +187,28 @@ def test_the_transports_are_compared_round_by_round_on_the_last_step():
     target = overhead._target(rows)
     assert (target["transport"], target["step"], target["verdict"]) == ("http", "inline_parse", "fail")
     assert overhead._target(rows[2:])["transport"] == "websocket"
+    targets = overhead._targets(rows)  # every path on its last step, lowest first
+    assert [(x["transport"], x["step"], x["verdict"]) for x in targets] == [("websocket", "inline_parse", "pass"), ("http", "inline_parse", "fail")]
     text = overhead.markdown({"generated_at": "t", "duration_s": 1.0, "machine": {"cpus": 2, "platform": "p"},
                               "config": {"threads": 0, "frames": 1, "rounds": 6, "transports": ["http", "websocket"]},
                               "steps": [{"key": s.key, "label": s.label} for s in (overhead.STEPS[0], overhead.STEPS[-1])],
-                              "rows": rows, "deltas": deltas, "transports": [both], "websocket_extensions": [], "target": target}, "cmd")
+                              "rows": rows, "deltas": deltas, "transports": [both], "websocket_extensions": [], "target": target,
+                              "targets": targets}, "cmd")
+    assert "The target on every path" in text and "| 6.5 [" in text and "| 10 %: pass |" in text
     assert "| msgpack, binary JPEG | 14.5 [" in text and "]: **fail** | 6.5 [" in text and "]: pass | -8.0 [" in text
     assert text.count("Each step against the one before") == 2  # a table per transport
+
+
+def test_a_step_that_only_moves_work_beside_the_model_shows_no_gain_in_the_client_latency():
+    request = {"total_ms": 0.0, "decode_ms": 0.0, "queue_ms": 0.0, "body_bytes": 1.0, "reply_bytes": 1.0}
+    jitter = [0.0, 0.2, -0.1, 0.1, -0.2, 0.05]
+
+    def row(step: str, model_ms: float) -> dict:
+        rounds = [[{**request, "client_ms": 13.0 + j, "model_ms": model_ms + j}] for j in jitter]
+        return overhead._row(next(s for s in overhead.STEPS if s.key == step), "jpeg", rounds, [0.5] * 6, [30.0] * 6)
+
+    # the same client latency, one more ms inside the model's time: the overhead falls by that ms, the latency does not
+    (d,) = overhead._deltas([row("inline_parse", 10.0), row("digest_while_running", 11.0)])
+    assert d["delta_ms"] == pytest.approx(-1.0) and d["verdict"] == "lower"
+    assert d["model_delta_ms"] == pytest.approx(1.0) and d["model_verdict"] == "higher"
+    assert d["client_delta_ms"] == pytest.approx(0.0) and d["client_verdict"] == "within noise"
