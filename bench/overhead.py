@@ -28,6 +28,11 @@ median per step and transport; the 95 % intervals resample whole rounds
 (``bench.timing.bootstrap_ci``), and a step's change against the one before, like the
 websocket against HTTP on the last step, is the paired per-round difference: an
 interval that holds 0 is "within noise".
+
+A fast path for one frame at a time must not cost throughput: in the first
+``load_rounds`` rounds each step's server also takes ``load_sessions`` websocket
+sessions at once, closed loop, for ``load_s`` seconds, and its frames/s are compared
+step by step the same way.
 """
 
 from __future__ import annotations
@@ -109,6 +114,9 @@ class OverheadConfig:
     transports: tuple[str, ...] = tuple(TRANSPORTS)
     smoke: bool = False
     seed: int = 0
+    load_sessions: int = 8  # websocket sessions of the load measured per step in the first load_rounds rounds (0: none)
+    load_rounds: int = 4
+    load_s: float = 4.0  # seconds of load per step and round
 
     def __post_init__(self) -> None:
         problems = []
@@ -116,6 +124,8 @@ class OverheadConfig:
             problems.append("rounds, frames and floor_requests must be >= 1")
         if self.threads < 0:
             problems.append("threads must be >= 0")
+        if self.load_sessions < 0 or self.load_rounds < 0 or self.load_s <= 0:
+            problems.append("load_sessions and load_rounds must be >= 0 and load_s > 0")
         known = [s.key for s in STEPS]
         unknown = [s for s in self.steps if s not in known]
         if unknown or not self.steps:
@@ -241,6 +251,40 @@ def _session(server: Any, client: httpx.Client, transport: str, session_id: str,
     return rows, cpu_ms
 
 
+def _load(server: Any, prefix: str, bodies: list[bytes], sessions: int, seconds: float) -> float:
+    """Frames per second answered to ``sessions`` websocket streams at once, each sending its next frame as soon as
+    its reply is in (closed loop), for ``seconds``. A stream that has sent every frame goes on as a new session."""
+    import itertools
+    import threading
+
+    counts = [0] * sessions
+    failures: list[BaseException] = []
+    stop = time.perf_counter() + seconds
+
+    def stream(k: int) -> None:
+        try:
+            for n in itertools.count():
+                with _ws_connect(server, f"{prefix}-{k}-{n}") as ws:
+                    send, _ = _ws_sender(ws)
+                    for body in bodies:
+                        if time.perf_counter() >= stop:
+                            return
+                        send(body)
+                        counts[k] += 1
+        except BaseException as exc:  # re-raised on the calling thread
+            failures.append(exc)
+
+    threads = [threading.Thread(target=stream, args=(k,)) for k in range(sessions)]
+    start = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if failures:
+        raise failures[0]
+    return sum(counts) / (time.perf_counter() - start)
+
+
 def _floor(client: httpx.Client, n: int) -> float:
     samples = []
     for _ in range(n):
@@ -278,6 +322,14 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
     log(f"overhead: rendering {cfg.frames + 1} frames")
     rendered = _frames(cfg.model_dir, cfg.frames + 1, cfg.seed)
     wire = {f: _wire_frames(rendered, f) for f in cfg.image_formats}
+    load_format = "jpeg" if "jpeg" in cfg.image_formats else cfg.image_formats[0]
+    load_bodies: list[bytes] = []
+    if cfg.load_sessions and cfg.load_rounds:
+        # enough for one session at 16 frames/s (8 sessions of tiny on 2 cores: about 6 each); a faster one goes on anew
+        count = int(cfg.load_s * 16) + 2
+        log(f"overhead: rendering {count} frames for the load")
+        load_bodies = _bodies(_wire_frames(_frames(cfg.model_dir, count, cfg.seed + 1), load_format), "load", "websocket")
+    loads: dict[str, list[float]] = {s.key: [] for s in steps}  # frames/s per step, one per load round
     warm = wire.get("jpeg") or _wire_frames(rendered[:2], "jpeg")
     # samples[(step, format, transport)][round] = per-frame rows of that round
     keys = [(s.key, f, t) for s in steps for f in cfg.image_formats for t in cfg.transports]
@@ -315,6 +367,8 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
                         cpu[(step.key, image_format, transport)].append(cpu_ms)
                         samples[(step.key, image_format, transport)].append(rows[1:])  # the session's first frame excluded
                 floors[step.key].append(_floor(client, cfg.floor_requests))
+                if load_bodies and r < cfg.load_rounds:
+                    loads[step.key].append(_load(server, f"load-r{r}-{step.key}", load_bodies, cfg.load_sessions, cfg.load_s))
     rows = [_row(step, f, samples[(step.key, f, t)], floors[step.key], cpu[(step.key, f, t)], t)
             for t in cfg.transports for f in cfg.image_formats for step in steps]
     return {
@@ -330,6 +384,7 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
         "websocket_extensions": extensions,
         "target": _target(rows),
         "targets": _targets(rows),
+        "load": _load_rows(steps, loads, cfg, load_format) if load_bodies else None,
     }
 
 
@@ -474,6 +529,20 @@ def _target(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ci = last["overhead_pct_ci"]
     return {"step": last["step"], "image_format": last["image_format"], "transport": transport, "value_pct": last["overhead_pct"],
             "ci95": ci, "target": f"<= {TARGET_PCT:g} %", "verdict": _target_verdict(ci)}
+
+
+def _load_rows(steps: list[Step], loads: dict[str, list[float]], cfg: OverheadConfig, image_format: str) -> dict[str, Any]:
+    """Throughput under load per step, and each step's paired per-round change against the one before (and the last
+    against the first); higher is better."""
+    rows = [{"step": s.key, "fps": _med(loads[s.key]), "fps_ci": _ci(np.asarray(loads[s.key])), "fps_per_round": loads[s.key]}
+            for s in steps]
+    pairs = list(zip(rows, rows[1:])) + ([(rows[0], rows[-1])] if len(rows) > 2 else [])
+    deltas = []
+    for before, after in pairs:
+        delta, ci = _paired(before, after, "fps")
+        deltas.append({"step": after["step"], "vs": before["step"], "delta_fps": delta, "delta_fps_ci": ci, "verdict": verdict(ci)})
+    return {"sessions": cfg.load_sessions, "seconds": cfg.load_s, "rounds": min(cfg.load_rounds, cfg.rounds),
+            "image_format": image_format, "rows": rows, "deltas": deltas}
 
 
 def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -631,6 +700,18 @@ def markdown(doc: dict[str, Any], command: str) -> str:
             lines.append(f"| {TRANSPORTS[x['transport']]} | {IMAGE_FORMATS[x['image_format']]} | {_f(x['overhead_ms'])} "
                          f"| {_f(x['model_ms'])} | {_f(x['value_pct'], '.1f')} {_interval(x['ci95'], '.1f')} "
                          f"| {TARGET_PCT:g} %: {shown[x['verdict']]} |")
+    load = doc.get("load")
+    if load:
+        lines += ["", f"Throughput under load, each step's server: {load['sessions']} websocket sessions at once, closed loop "
+                  f"(each sends its next frame when its reply is in), {IMAGE_FORMATS[load['image_format']]}, {load['seconds']:g} s "
+                  f"per step in each of the first {load['rounds']} rounds; frames/s answered [95 %] and the paired per-round "
+                  "change against the step before (and the last against the reference; with this few rounds an interval is "
+                  "rough); a fast path that helps one frame at a time must not cost this:", "",
+                  "| step | frames/s [95 %] |", "|---|---|"]
+        lines += [f"| {r['step']} | {_f(r['fps'], '.1f')} {_interval(r['fps_ci'], '.1f')} |" for r in load["rows"]]
+        lines += ["", "| step | vs | change frames/s [95 %] | verdict |", "|---|---|---|---|"]
+        lines += [f"| {d['step']} | {d['vs']} | {_f(d['delta_fps'], '+.1f')} {_interval(d['delta_fps_ci'], '.1f')} "
+                  f"| {d['verdict'] or '-'} |" for d in load["deltas"]]
     lines += ["", "What each step changes:", ""]
     for key, note in STEP_NOTES.items():
         if key in labels:
@@ -673,8 +754,8 @@ TIMELINE_NOTE = (
     "spread thin: the two thread hand-overs (0.34 ms, a wake-up of a sleeping thread each way; inference never runs on "
     "the event loop), the exchange of a 442 KB message, and some ten Python stages of 0.05 to 0.2 ms each, slower than "
     "the same code timed alone (the vectorised checks: 0.12 ms alone, 0.37 ms inside the server, just after "
-    "onnxruntime ran). The parse and the per-camera copies (0.19 + 0.40 ms for raw pixels) are what a frame format carrying the "
-    "six cameras' pixels as one block would cut."
+    "onnxruntime ran). The parse and the per-camera copies (0.19 + 0.40 ms for raw pixels) are what a frame format "
+    "carrying the six cameras' pixels as one block would cut."
 )
 
 STREAM_NOTE = (
@@ -709,6 +790,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated of {','.join(IMAGE_FORMATS)} (default %(default)s)")
     parser.add_argument("--transports", type=_names, default=d.transports,
                         help=f"comma-separated of {','.join(TRANSPORTS)} (default {','.join(d.transports)})")
+    parser.add_argument("--load-sessions", type=int, default=None,
+                        help=f"websocket sessions of the throughput load per step (default {d.load_sessions}, smoke 2; 0: no load)")
+    parser.add_argument("--load-rounds", type=int, default=d.load_rounds, help=f"rounds that measure the load (default {d.load_rounds})")
+    parser.add_argument("--load-s", type=float, default=None, help=f"seconds of load per step and round (default {d.load_s:g}, smoke 0.5)")
     parser.add_argument("--smoke", action="store_true", help="2 rounds of 2 frames: a check of the code, not a measurement")
     parser.add_argument("--write-docs", action="store_true", help=f"rewrite the committed {DOCS_MARKDOWN} section and {DOCS_JSON}")
     parser.add_argument("--json", type=Path, default=None, help=f"write the run here (--write-docs: {DOCS_JSON})")
@@ -727,6 +812,9 @@ def config_from_args(args: argparse.Namespace) -> OverheadConfig:
         rounds=args.rounds if args.rounds is not None else (2 if args.smoke else d.rounds),
         frames=args.frames if args.frames is not None else (2 if args.smoke else d.frames),
         floor_requests=3 if args.smoke else d.floor_requests,
+        load_sessions=args.load_sessions if args.load_sessions is not None else (2 if args.smoke else d.load_sessions),
+        load_rounds=args.load_rounds,
+        load_s=args.load_s if args.load_s is not None else (0.5 if args.smoke else d.load_s),
         threads=args.threads,
         steps=tuple(args.steps),
         image_formats=tuple(args.image_formats),
@@ -763,6 +851,9 @@ def command_line(args: argparse.Namespace, cfg: OverheadConfig) -> str:
         parts += ["--image-formats", ",".join(cfg.image_formats)]
     if cfg.transports != OverheadConfig.transports:
         parts += ["--transports", ",".join(cfg.transports)]
+    d = OverheadConfig(smoke=cfg.smoke, load_sessions=2, load_s=0.5) if cfg.smoke else OverheadConfig()  # what --smoke sets
+    if (cfg.load_sessions, cfg.load_rounds, cfg.load_s) != (d.load_sessions, d.load_rounds, d.load_s):
+        parts += ["--load-sessions", str(cfg.load_sessions), "--load-rounds", str(cfg.load_rounds), "--load-s", f"{cfg.load_s:g}"]
     json_path, page = output_paths(args)
     if not args.write_docs or json_path != DOCS_JSON:
         parts += ["--json", str(json_path)]
@@ -795,6 +886,9 @@ def run_command(args: argparse.Namespace) -> int:
     for c in doc["transports"]:
         log(f"{c['step']} {c['image_format']}: http {c['http_pct']:.1f} %, websocket {c['websocket_pct']:.1f} %, "
             f"websocket - http {c['delta_pct']:+.1f} points {_interval(c['delta_pct_ci'], '.1f')} -> {c['verdict']}")
+    if doc.get("load"):
+        for r in doc["load"]["rows"]:
+            log(f"load {r['step']:22s} {r['fps']:6.1f} frames/s {_interval(r['fps_ci'], '.1f')}")
     for x in doc["targets"]:
         log(f"target {t['target']} ({x['transport']}, {x['image_format']}): {x['value_pct']:.1f} % {_interval(x['ci95'], '.1f')} -> {x['verdict']}")
     print(f"wrote {json_path} and the {SECTION!r} section of {page}", file=sys.stderr)

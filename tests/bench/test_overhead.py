@@ -59,6 +59,12 @@ def test_the_run_writes_its_json(smoke):
         float(np.median(np.array(ws["overhead_pct_per_round"]) - np.array(http["overhead_pct_per_round"]))))
     assert both["verdict"] is None  # 2 rounds: no interval
     assert doc["websocket_extensions"] == []  # the service declines permessage-deflate (service/cli.py)
+    # the load: two sessions at once in both rounds, every reply counted
+    load = doc["load"]
+    assert (load["sessions"], load["rounds"], load["image_format"]) == (2, 2, "jpeg")
+    (row,) = load["rows"]
+    assert row["step"] == LAST and len(row["fps_per_round"]) == 2 and all(f > 0 for f in row["fps_per_round"])
+    assert load["deltas"] == []
     assert doc["target"]["step"] == LAST and doc["target"]["verdict"] is None
     assert doc["target"]["transport"] == "http"
     assert doc["command"].startswith("resworld bench overhead --smoke ")
@@ -76,6 +82,7 @@ def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
     assert "Websocket extensions the service agreed to: none" in text
     assert f"step `{LAST}`, HTTP `POST /v1/plan`, msgpack, binary JPEG:" in text  # the target names what it is for
     assert overhead.STREAM_NOTE in text
+    assert "Throughput under load, each step's server: 2 websocket sessions at once" in text
     assert doc["command"] in text
 
 
@@ -119,6 +126,10 @@ def test_the_quoted_command_parses_back_to_the_run():
     assert command == "resworld bench overhead --write-docs --model-dir weights/tiny-export --rounds 12 --frames 16 --threads 0"
     again = _args(*command.split()[3:])
     assert overhead.config_from_args(again) == overhead.config_from_args(args)
+    loaded = _args("--write-docs", "--load-sessions", "4", "--load-s", "2")  # a load other than the default is quoted
+    command = overhead.command_line(loaded, overhead.config_from_args(loaded))
+    assert command.endswith("--threads 0 --load-sessions 4 --load-rounds 4 --load-s 2")
+    assert overhead.config_from_args(_args(*command.split()[3:])) == overhead.config_from_args(loaded)
 
 
 def test_each_step_adds_to_the_one_before():
@@ -212,3 +223,15 @@ def test_a_step_that_only_moves_work_beside_the_model_shows_no_gain_in_the_clien
     assert d["delta_ms"] == pytest.approx(-1.0) and d["verdict"] == "lower"
     assert d["model_delta_ms"] == pytest.approx(1.0) and d["model_verdict"] == "higher"
     assert d["client_delta_ms"] == pytest.approx(0.0) and d["client_verdict"] == "within noise"
+
+
+def test_the_load_is_compared_step_by_step_and_higher_is_better():
+    steps = [s for s in overhead.STEPS if s.key in ("inline_parse", "digest_while_running", "inline_decode_threads")]
+    loads = {"inline_parse": [40.0, 42.0, 39.0, 41.0, 40.5, 41.5], "digest_while_running": [40.5, 41.0, 39.5, 41.5, 40.0, 42.0],
+             "inline_decode_threads": [35.0, 36.0, 34.0, 35.5, 35.0, 36.5]}
+    load = overhead._load_rows(steps, loads, overhead.OverheadConfig(rounds=6, load_rounds=6), "jpeg")
+    assert [r["fps"] for r in load["rows"]] == [40.75, 40.75, 35.25]
+    verdicts = {(d["step"], d["vs"]): d["verdict"] for d in load["deltas"]}
+    assert verdicts == {("digest_while_running", "inline_parse"): "within noise",
+                        ("inline_decode_threads", "digest_while_running"): "lower",
+                        ("inline_decode_threads", "inline_parse"): "lower"}
