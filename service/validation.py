@@ -232,7 +232,7 @@ _INSIDE = 1e-9
 
 
 def _all(mask: np.ndarray) -> bool:
-    return bool(mask.all())  # the method: numpy's np.all wrapper costs as much again on these small arrays
+    return bool(mask.all())  # the method: numpy's np.all wrapper adds microseconds a call on these small arrays
 
 
 def _within(values: np.ndarray, low: float, high: float) -> bool:
