@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import json
 import shlex
 import sys
@@ -54,6 +55,9 @@ OFFICIAL_DEADLINE_S = 600.0  # the official servers' request deadline and start-
 Log = Callable[[str], None]
 
 
+IMAGE_FORMATS = {"raw": "raw pixels", "png": "PNG", "jpeg": "JPEG"}  # resworld drive --image-format
+
+
 @dataclass(frozen=True)
 class DriveLoopConfig:
     """One ``resworld bench drive-loop`` run. Times in seconds, budget in milliseconds.
@@ -71,6 +75,8 @@ class DriveLoopConfig:
         official_episode_s: the official episodes' length (about 6 calls at 3 s).
         cache_dir: the official exports (``bench.models``'s cache, shared with ``resworld bench``).
         warmup_s: the excluded warm-up episode per server (0.5 s: one call).
+        image_formats: how the tiny frames carry their images, each driven at every level, the
+            formats alternating (``raw``, the drive's default, and ``png``); official: the first.
     """
 
     model_dir: Path = Path("weights/tiny-export")
@@ -85,9 +91,13 @@ class DriveLoopConfig:
     official_episode_s: float = 3.0
     cache_dir: Path = Path("artifacts/bench")
     warmup_s: float = 0.5
+    image_formats: tuple[str, ...] = ("raw", "png")
 
     def __post_init__(self) -> None:
         problems = []
+        bad = [f for f in self.image_formats if f not in IMAGE_FORMATS]
+        if bad or not self.image_formats or len(set(self.image_formats)) != len(self.image_formats):
+            problems.append(f"image_formats: each of {', '.join(IMAGE_FORMATS)} at most once, got {list(self.image_formats)}")
         if not self.workers or any(w < 1 for w in self.workers):
             problems.append(f"workers must be positive integers, got {list(self.workers)}")
         if self.scenes < 1:
@@ -175,7 +185,7 @@ def _planner_class():
     from resworld_drive.planners import ServicePlanner
 
     class TimedPlanner(ServicePlanner):
-        """The served ``model`` method, timing how long its frame takes to build (PNG encoding)."""
+        """The served ``model`` method, timing how long its frame takes to build (the images' encoding)."""
 
         def __init__(self, connection: Any):
             super().__init__("model", connection)
@@ -292,20 +302,29 @@ def _with_timeout(world: Any, timeout_s: float) -> Any:
 
 
 def drive_server(url: str, worlds: Sequence[Any], levels: Sequence[int], cfg: DriveLoopConfig, episode_s: float,
-                 label: str, log: Log) -> dict[str, Any]:
-    """Every level against one service: a warm-up episode first (excluded), then the levels in order."""
+                 label: str, log: Log, image_formats: Sequence[str] = ("raw",)) -> dict[str, Any]:
+    """Every level against one service, once per image format: a warm-up episode per format first (excluded),
+    then the levels in order, the formats alternating within each level (side by side)."""
     from resworld_data.world import RenderConfig
     from resworld_drive.planners import ServiceTarget
 
     Connection = _connection_class()
-    # no re-sends: a call's time is one request's, and a failed request fails the run
-    target = ServiceTarget(url=url, timeout_s=OFFICIAL_DEADLINE_S, retries=0)
-    with Connection(target) as connection:
-        info = connection.model_info
+    with contextlib.ExitStack() as stack:
+        # no re-sends: a call's time is one request's, and a failed request fails the run
+        connections = {f: stack.enter_context(Connection(ServiceTarget(url=url, timeout_s=OFFICIAL_DEADLINE_S, retries=0,
+                                                                        image_format=f)))
+                       for f in image_formats}
+        info = connections[image_formats[0]].model_info
         render = RenderConfig(height=info.image_height, width=info.image_width)
-        drive_level([_with_timeout(worlds[0], min(cfg.warmup_s, episode_s))], connection, 1, render, cfg.budget_ms / 1e3, cfg.warmup_s,
-                    log=lambda line: None, label="warm-up")
-        rows = [drive_level(worlds, connection, w, render, cfg.budget_ms / 1e3, episode_s, log, label) for w in levels]
+        for f, connection in connections.items():
+            drive_level([_with_timeout(worlds[0], min(cfg.warmup_s, episode_s))], connection, 1, render, cfg.budget_ms / 1e3,
+                        cfg.warmup_s, log=lambda line: None, label="warm-up")
+        rows = []
+        for k, w in enumerate(levels):
+            for f in (image_formats if k % 2 == 0 else image_formats[::-1]):
+                row = drive_level(worlds, connections[f], w, render, cfg.budget_ms / 1e3, episode_s, log, f"{label} {f}")
+                rows.append({**row, "image_format": f})
+        rows.sort(key=lambda r: (list(image_formats).index(r["image_format"]), list(levels).index(r["workers"])))
         model = {"name": info.name, "version": info.version, "hash": info.hash, "trained": info.trained,
                  "image": f"{info.image_width}x{info.image_height}"}
     return {"model": model, "levels": rows}
@@ -347,11 +366,12 @@ def run(cfg: DriveLoopConfig, log: Log = print) -> dict[str, Any]:
     scenes = build_worlds(cfg.seed, cfg.scenes, max(cfg.episode_s, cfg.official_episode_s), log)
     worlds = [_with_timeout(w, cfg.episode_s) for w in scenes]
     if cfg.url is not None:
-        doc["tiny"] = {"server": cfg.url, **drive_server(cfg.url, worlds, cfg.workers, cfg, cfg.episode_s, "tiny", log)}
+        doc["tiny"] = {"server": cfg.url, **drive_server(cfg.url, worlds, cfg.workers, cfg, cfg.episode_s, "tiny", log,
+                                                         cfg.image_formats)}
     else:
         with ServerProcess(cfg.model_dir, settings) as server:
             doc["tiny"] = {"server": f"resworld serve --model-dir {cfg.model_dir}",
-                           **drive_server(server.url, worlds, cfg.workers, cfg, cfg.episode_s, "tiny", log)}
+                           **drive_server(server.url, worlds, cfg.workers, cfg, cfg.episode_s, "tiny", log, cfg.image_formats)}
     doc["official"] = []
     if cfg.official:
         official_worlds = [_with_timeout(scenes[0], cfg.official_episode_s)]
@@ -360,7 +380,8 @@ def run(cfg: DriveLoopConfig, log: Log = print) -> dict[str, Any]:
             # over the budget is counted, never cut, so the server's own deadline must not cut it either
             official_settings = {**settings, "RESWORLD_MAX_BATCH_SIZE": "1", "RESWORLD_REQUEST_TIMEOUT_S": str(OFFICIAL_DEADLINE_S)}
             with ServerProcess(model_dir, official_settings, ready_timeout_s=OFFICIAL_DEADLINE_S) as server:
-                part = drive_server(server.url, official_worlds, (1,), cfg, cfg.official_episode_s, f"official {precision}", log)
+                part = drive_server(server.url, official_worlds, (1,), cfg, cfg.official_episode_s, f"official {precision}", log,
+                                    cfg.image_formats[:1])
             doc["official"].append({"precision": precision, "model_dir": str(model_dir), **part})
     wall = time.perf_counter() - t0
     doc["duration_s"] = wall
@@ -379,7 +400,8 @@ def _f(x: float | None, spec: str = ".0f") -> str:
 def _row(model: str, r: dict[str, Any]) -> str:
     c, s, cl, rd, st = r["call_ms"], r["server_ms"], r["client_ms"], r["render_ms"], r["step_ms"]
     within = "yes" if c["p99"] is not None and c["p99"] <= r["budget_ms"] else "**no**"
-    return (f"| {model} | {r['workers']} | {r['planner_calls']} | {_f(c['p50'])} | {_f(c['p99'])} | "
+    frames = IMAGE_FORMATS[r.get("image_format", "png")]
+    return (f"| {model} | {frames} | {r['workers']} | {r['planner_calls']} | {_f(c['p50'])} | {_f(c['p99'])} | "
             f"{r['budget_misses']}/{r['planner_calls']} | {within} | {_f(s['p50'])} | {_f(s['p99'])} | "
             f"{_f(r['server_parts_p50_ms']['queue_ms'])} | {_f(cl['p50'])} | {_f(r['encode_ms']['p50'])} | "
             f"{_f(rd['p50'])} | {_f(st['p50'])} / {_f(st['p99'])} | {_f(r['mean_batch_size'], '.1f')} | "
@@ -401,20 +423,22 @@ def markdown(doc: dict[str, Any], command: str) -> str:
         + (f", {100 * foreign:.0f} % of the CPU time used by other processes during the run" if foreign is not None else "")
         + ".",
         "",
-        f"`resworld drive`'s closed loop (`model` method, PNG frames, one service session per episode) against "
-        f"`resworld serve`: {cfg['scenes']} episode{'s' if cfg['scenes'] > 1 else ''} of {cfg['episode_s']:g} s (scenes "
+        f"`resworld drive`'s closed loop (`model` method, one service session per episode) against "
+        f"`resworld serve`, its frames carrying {_formats_text(cfg.get('image_formats') or ['png'])} (`--image-format`; "
+        "each format at every level, the formats alternating): "
+        f"{cfg['scenes']} episode{'s' if cfg['scenes'] > 1 else ''} of {cfg['episode_s']:g} s (scenes "
         f"`({cfg['seed']}, i)`, a call every 0.5 s) per level, driven {_levels_text(cfg['workers'])} at once "
         f"(`--workers`); official: one episode of "
         f"{cfg['official_episode_s']:g} s per precision (random-init weights: speed only). A call is timed as "
         f"`resworld drive` times it (nuPlan's budget: {cfg['budget_ms']:g} ms per call, overruns counted, never cut). "
         "*server* is the reply's `timing.total_ms` (request arrival to result; *queue* its wait for the engine); "
-        "*client* is the call minus the server: building the frame (*encode*, PNG of six cameras) plus HTTP and "
-        "parsing. *render* (the six cameras at the simulated pose) is not part of the call but of the simulator "
+        "*client* is the call minus the server: building the frame (*encode*: six cameras' PNG, or their raw bytes) "
+        "plus HTTP and parsing. *render* (the six cameras at the simulated pose) is not part of the call but of the simulator "
         "step; *step* is render + call.",
         "",
-        "| model | episodes at once | calls | call p50 ms | call p99 ms | over budget | p99 within | server p50 ms | "
+        "| model | frames | episodes at once | calls | call p50 ms | call p99 ms | over budget | p99 within | server p50 ms | "
         "server p99 ms | queue p50 ms | client p50 ms | encode p50 ms | render p50 ms | step p50 / p99 ms | mean batch | calls/s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     tiny = doc["tiny"]
     for r in tiny["levels"]:
@@ -424,6 +448,12 @@ def markdown(doc: dict[str, Any], command: str) -> str:
             lines.append(_row(f"official {part['precision']} ({part['model']['image']})", r))
     lines += ["", _verdict(doc), ""]
     return "\n".join(lines)
+
+
+def _formats_text(formats: Sequence[str]) -> str:
+    """raw pixels or PNG."""
+    names = [IMAGE_FORMATS[f] for f in formats]
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
 
 
 def _levels_text(levels: Sequence[int]) -> str:
@@ -439,7 +469,8 @@ def _verdict(doc: dict[str, Any]) -> str:
         c = r["call_ms"]
         share = None if not c["p50"] else r["server_parts_p50_ms"]["queue_ms"] / c["p50"]
         state = "holds" if c["p99"] <= r["budget_ms"] else "is missed"
-        out.append(f"tiny at {r['workers']} at once: the budget {state} at p99 ({c['p99']:.0f} ms, "
+        out.append(f"tiny, {IMAGE_FORMATS[r.get('image_format', 'png')]}, at {r['workers']} at once: the budget {state} "
+                   f"at p99 ({c['p99']:.0f} ms, "
                    f"{r['budget_misses']} of {r['planner_calls']} calls over)"
                    + (f"; {100 * share:.0f} % of the median call is the server's queue" if share is not None else ""))
     for part in doc["official"]:
@@ -463,6 +494,10 @@ def _levels(text: str) -> tuple[int, ...]:
     return levels
 
 
+def _formats(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``resworld bench drive-loop``."""
     d = DriveLoopConfig.__dataclass_fields__
@@ -475,6 +510,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=d["seed"].default, help="scene seed (default %(default)s)")
     parser.add_argument("--budget-ms", type=float, default=d["budget_ms"].default, help="per call (default %(default)s)")
     parser.add_argument("--threads", type=int, default=d["threads"].default, help="server onnxruntime threads (0: default)")
+    parser.add_argument("--image-formats", type=_formats, default=d["image_formats"].default,
+                        help=f"tiny frames' image formats, side by side (default {','.join(d['image_formats'].default)}; "
+                        f"of {','.join(IMAGE_FORMATS)}); official: the first")
     parser.add_argument("--no-official", dest="official", action="store_false", help="tiny only")
     parser.add_argument("--official-episode-s", type=float, default=d["official_episode_s"].default,
                         help="official episode length, s (default %(default)s: about 6 calls)")
@@ -493,6 +531,8 @@ def command_line(args: argparse.Namespace) -> str:
         parts += ["--model-dir", str(args.model_dir)]
     if tuple(args.workers) != d.workers:
         parts += ["--workers", ",".join(map(str, args.workers))]
+    if tuple(args.image_formats) != d.image_formats:
+        parts += ["--image-formats", ",".join(args.image_formats)]
     for flag, name in (("--scenes", "scenes"), ("--episode-s", "episode_s"), ("--seed", "seed"), ("--budget-ms", "budget_ms"),
                        ("--threads", "threads"), ("--official-episode-s", "official_episode_s")):
         if getattr(args, name) != getattr(d, name):
@@ -520,7 +560,8 @@ def run_command(args: argparse.Namespace) -> int:
     try:
         cfg = DriveLoopConfig(model_dir=Path(args.model_dir), url=args.url, workers=tuple(args.workers), scenes=args.scenes,
                               episode_s=args.episode_s, seed=args.seed, budget_ms=args.budget_ms, threads=args.threads,
-                              official=args.official, official_episode_s=args.official_episode_s, cache_dir=Path(args.cache_dir))
+                              official=args.official, official_episode_s=args.official_episode_s, cache_dir=Path(args.cache_dir),
+                              image_formats=tuple(args.image_formats))
     except ValueError as exc:
         say(str(exc))
         return 2

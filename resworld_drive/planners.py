@@ -68,8 +68,9 @@ class ServiceTarget:
         url: a running service or fleet router (``http://host:port``); or
         model_dir: an exported model, served in this process (``service.app.create_app``).
         api_key: sent as ``Authorization: Bearer`` (``url`` only).
-        image_format: how frames carry images: ``png`` (lossless, the default: the
-            model sees the rendered pixels) or ``jpeg``.
+        image_format: how frames carry images: ``raw`` (the rendered pixels as they are,
+            the default: nothing to encode or decode, and what the model sees is the
+            render), ``png`` (lossless as well, smaller on a network) or ``jpeg``.
         timeout_s: per request, seconds.
         retries: how often one frame is re-sent after a router's 502/503/504 or a
             dropped connection (a fleet losing a replica); a re-sent frame that had
@@ -81,7 +82,7 @@ class ServiceTarget:
     url: str | None = None
     model_dir: Path | None = None
     api_key: str | None = None
-    image_format: str = "png"
+    image_format: str = "raw"
     timeout_s: float = 120.0
     retries: int = 8
     retry_wait_s: float = 0.25
@@ -92,8 +93,8 @@ class ServiceTarget:
             raise ValueError("give exactly one of url (a running service) and model_dir (an export served in process)")
         if self.model_dir is not None and not (Path(self.model_dir) / "manifest.json").is_file():
             raise ValueError(f"model_dir: no manifest.json in {self.model_dir} (export a model first: resworld export)")
-        if self.image_format not in ("png", "jpeg"):
-            raise ValueError(f"image_format must be 'png' or 'jpeg', got {self.image_format!r}")
+        if self.image_format not in ("raw", "png", "jpeg"):
+            raise ValueError(f"image_format must be 'raw', 'png' or 'jpeg', got {self.image_format!r}")
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.retries < 0:
@@ -138,13 +139,16 @@ class ServiceConnection:
         # The SDK retries what its policy names; a router in front of replicas answers
         # 502/504 while a dead replica is being routed around, as the service's 503.
         retry = RetryPolicy(max_retries=t.retries, backoff_s=t.retry_wait_s, max_wait_s=5.0, statuses=(502, 503, 504))
+        # msgpack: images travel as bytes (JSON would carry them as base64, a third larger, encoded and decoded per frame)
         try:
             if t.url is not None:
-                self.client = ResWorldClient(t.url, api_key=t.api_key, timeout_s=t.timeout_s, retry=retry, sleep=self._sleep)
+                self.client = ResWorldClient(t.url, api_key=t.api_key, timeout_s=t.timeout_s, encoding="msgpack", retry=retry,
+                                             sleep=self._sleep)
             else:
                 self._app_client = _start_app(Path(t.model_dir), t.intra_op_threads)
                 self.client = ResWorldClient(
-                    IN_PROCESS_URL, timeout_s=t.timeout_s, retry=retry, transport=_AppTransport(self._app_client), sleep=self._sleep
+                    IN_PROCESS_URL, timeout_s=t.timeout_s, encoding="msgpack", retry=retry, transport=_AppTransport(self._app_client),
+                    sleep=self._sleep,
                 )
             self.client.wait_ready(timeout_s=max(60.0, t.timeout_s))
             self.model_info = self.client.model()

@@ -8,7 +8,8 @@ and the builders of :mod:`clients.record` (the session recorder's); one message 
 planner call on each of these channels, log time the planner input's timestamp:
 
 - ``/camera/<CAM>`` ``foxglove.CompressedImage``: the images the served model was sent
-  (the request's PNG/JPEG bytes); baselines read no pixels and get no camera channel;
+  (the request's PNG/JPEG bytes; raw pixels as lossless PNG); baselines read no pixels
+  and get no camera channel;
 - ``/tf`` ``foxglove.FrameTransforms``: ``world -> ego``, the simulator's true rear-axle
   pose in the scene's global frame (a watched session can only rebuild odometry), and
   the fixed ``ego -> planning``;
@@ -55,7 +56,7 @@ from clients.record import (
     to_stamp,
     trajectory_entities,
 )
-from clients.sdk import FrameResult, PlanFrame
+from clients.sdk import FrameResult, PlanFrame, encode_image
 from service.schemas import HistoryInfo, ModelRef, Timing
 
 from .episode import EpisodeResult, PlanStep
@@ -65,6 +66,14 @@ from .watch import AGENT_KINDS, RunningScores, SceneFrame
 LIBRARY = "resworld drive"
 AGENT_HEIGHT_M = {"vehicle": 1.6, "pedestrian": 1.8, "static": 3.0}
 
+
+
+def _image_bytes(cam: Any) -> bytes:
+    """A request camera's image for a ``CompressedImage``: its JPEG/PNG bytes, or its raw pixels as PNG."""
+    if cam.image is not None:
+        return bytes(cam.image)
+    height, width, _ = cam.pixels.shape
+    return encode_image(np.frombuffer(cam.pixels.data, np.uint8).reshape(height, width, 3), "png")
 
 class DriveStepInfo(BaseModel):
     """One ``/timing`` message: one planner call of a drive episode."""
@@ -205,7 +214,7 @@ class EpisodeRecording:
             for camera, cam in reply[0].cameras.items():
                 topic = CAMERA_TOPIC.format(camera)
                 rec.foxglove_channel(topic, fg.CompressedImage)
-                rec.write(topic, compressed_image(camera, bytes(cam.image), at).encode(), log_ns, now)
+                rec.write(topic, compressed_image(camera, _image_bytes(cam), at).encode(), log_ns, now)
         rec.write("/tf", tf_message(Pose2D(*scene.pose), at).encode(), log_ns, now)
         plan = (fg.SceneUpdate(entities=trajectory_entities(reply[1], at)) if reply is not None
                 else plan_only_message(scene.plan, t.method, at))

@@ -36,7 +36,8 @@ def test_every_planner_call_is_timed_and_split(short_run):
     code, doc, _ = short_run
     assert code == 0
     levels = doc["tiny"]["levels"]
-    assert [r["workers"] for r in levels] == [1, 2]
+    # every level once per image format: raw pixels (the drive's default) and PNG, side by side
+    assert [(r["image_format"], r["workers"]) for r in levels] == [("raw", 1), ("raw", 2), ("png", 1), ("png", 2)]
     for r in levels:
         # 1 s episodes plan at 0 and 0.5 s: two calls each, every one answered
         assert r["episodes"] == 2 and r["planner_calls"] == 4
@@ -56,8 +57,8 @@ def test_every_planner_call_is_timed_and_split(short_run):
 def test_the_report_has_a_row_per_level(short_run):
     _, doc, text = short_run
     assert text.startswith("## Drive loop: planner calls against the 1 s budget")
-    assert "| tiny (256x96) | 1 | 4 |" in text and "| tiny (256x96) | 2 | 4 |" in text
-    assert "Reading: tiny at 1 at once" in text
+    assert "| tiny (256x96) | raw pixels | 1 | 4 |" in text and "| tiny (256x96) | PNG | 2 | 4 |" in text
+    assert "Reading: tiny, raw pixels, at 1 at once" in text and "tiny, PNG, at 2 at once" in text
     assert doc["command"] == ("resworld bench drive-loop --model-dir " + str(ROOT / "weights" / "tiny-export")
                               + " --workers 1,2 --scenes 2 --episode-s 1 --no-official --json " + doc["command"].split()[-1])
 
@@ -77,7 +78,7 @@ def test_official_rows_are_read_against_the_budget(short_run):
     level = {**doc["tiny"]["levels"][0], "workers": 1, "budget_misses": 3, "planner_calls": 4}
     official = [{"precision": p, "model": {**doc["tiny"]["model"], "image": "704x256"}, "levels": [level]} for p in ("fp32", "int8")]
     text = drive_loop.markdown({**doc, "official": official}, doc["command"])
-    assert "| official fp32 (704x256) | 1 | 4 |" in text and "| official int8 (704x256) | 1 | 4 |" in text
+    assert "| official fp32 (704x256) | raw pixels | 1 | 4 |" in text and "| official int8 (704x256) | raw pixels | 1 | 4 |" in text
     assert "official int8 on this CPU:" in text and "3 of 4 calls over 1000 ms" in text
 
 
@@ -103,6 +104,8 @@ def test_bad_settings_are_named(tmp_path, capsys):
     assert "no manifest.json" in capsys.readouterr().err
     with pytest.raises(ValueError, match="episode_s"):
         drive_loop.DriveLoopConfig(episode_s=0)
+    with pytest.raises(ValueError, match="image_formats"):
+        drive_loop.DriveLoopConfig(image_formats=("raw", "bmp"))
 
 
 def test_the_default_run_is_the_documented_one():
@@ -111,3 +114,6 @@ def test_the_default_run_is_the_documented_one():
     assert cfg.workers == (1, 4, 16) and cfg.scenes == 16 and cfg.official and cfg.budget_ms == 1000.0
     assert int(cfg.official_episode_s / 0.5) == 6
     assert drive_loop.command_line(_args("--write-docs")) == "resworld bench drive-loop --write-docs"
+    assert cfg.image_formats == ("raw", "png")
+    assert drive_loop.command_line(_args("--write-docs", "--image-formats", "png")) == \
+        "resworld bench drive-loop --image-formats png --write-docs"

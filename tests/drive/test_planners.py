@@ -196,8 +196,9 @@ def test_served_frames_are_the_sdk_frames(export_tiny, drive_frames):
             p.start("ep-1")
         f = drive_frames[1]
         sent = model.frame(planner_input(f, 0, 0.0, "ep-1"))
-        sdk = frame_from_world(f, session_id=session_id_for("ep-1", "model"), image_format="png", timestamp=0.0, reset=True)
-        assert sent == sdk
+        # raw pixels by default: the rendered pixels, nothing encoded
+        sdk = frame_from_world(f, session_id=session_id_for("ep-1", "model"), image_format="raw", timestamp=0.0, reset=True)
+        assert sent == sdk and all(c.pixels is not None and c.image is None for c in sent.cameras.values())
         blind = no_ego.frame(planner_input(f, 0, 0.0, "ep-1"))
         assert blind.ego_status == [0.0] * 9 and blind.session_id == "ep-1.model_no_ego"
         assert blind.cameras == sent.cameras
