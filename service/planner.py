@@ -409,10 +409,10 @@ class PlanService:
         items = list(names)
         results: list[Any] = [None] * len(items)
         errors: list[BaseException | None] = [None] * len(items)
-        todo = iter(range(len(items)))  # shared: each index is taken by one thread
+        left = iter(range(len(items)))  # shared: each index is taken by one thread
 
         def drain() -> None:
-            for k in todo:
+            for k in left:
                 try:
                     results[k] = fn(items[k])
                 except BaseException as exc:  # re-raised below, in camera order
