@@ -450,16 +450,19 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     return "\n".join(lines)
 
 
+def _one_of(names: Sequence[str]) -> str:
+    """``a``, ``a or b``, ``a, b or c``."""
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+
+
 def _formats_text(formats: Sequence[str]) -> str:
     """raw pixels or PNG."""
-    names = [IMAGE_FORMATS[f] for f in formats]
-    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+    return _one_of([IMAGE_FORMATS[f] for f in formats])
 
 
 def _levels_text(levels: Sequence[int]) -> str:
     """1, 4 or 16."""
-    names = [str(w) for w in levels]
-    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+    return _one_of([str(w) for w in levels])
 
 
 def _verdict(doc: dict[str, Any]) -> str:

@@ -582,7 +582,7 @@ STEP_NOTES = {
     "machine. Larger requests (every official frame) still decode their cameras in parallel on the pool",
     "inline_parse": "msgpack bodies up to `inline_parse_max_bytes_msgpack` are parsed on the loop (binary images are a "
     "copy, not a decode); it changes only bodies over 256 KiB, here the raw-pixel ones (430 KiB)",
-    "digest_while_running": "the replay digest (hashing the frame's image bytes: 58 KB of JPEG, 442 KB of raw pixels) is "
+    "digest_while_running": "the replay digest (hashing the frame's image bytes: 56 KB of JPEG, 442 KB of raw pixels) is "
     "computed on the event loop while the engine thread runs the frame, instead of before the frame is queued; a frame "
     "whose timestamp a committed one has still gets it first, to be recognised as a re-send (`Prepared.digest`, "
     "`Engine.submit(while_queued=...)`). The hashing shares the cores with onnxruntime, so part of what it saves can "
@@ -753,8 +753,8 @@ TIMELINE_NOTE = (
     "threads) and a 58 KB message, which leaves about 0.6 ms to the exchange. What is left is fixed per frame and "
     "spread thin: the two thread hand-overs (0.34 ms, a wake-up of a sleeping thread each way; inference never runs on "
     "the event loop), the exchange of a 442 KB message, and some ten Python stages of 0.05 to 0.2 ms each, slower than "
-    "the same code timed alone (the vectorised checks: 0.12 ms alone, 0.37 ms inside the server, just after "
-    "onnxruntime ran). The parse and the per-camera copies (0.19 + 0.40 ms for raw pixels) are what a frame format "
+    "the same code timed alone (the vectorised checks: 0.12 ms alone, 0.37 ms in the planner in process, just "
+    "after onnxruntime ran). The parse and the per-camera copies (0.19 + 0.40 ms for raw pixels) are what a frame format "
     "carrying the six cameras' pixels as one block would cut."
 )
 

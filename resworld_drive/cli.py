@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from clients.sdk import IMAGE_FORMATS
 from resworld_data.world import RenderConfig, WorldConfig
 from resworld_data.world.config import WORLD_PRESETS
 
@@ -267,7 +268,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--route-length-m", type=float, default=175.0, help="route length, metres (150 ... 200)")
     parser.add_argument("--ego-mlp", type=Path, help="ego-MLP weights (default weights/ego_mlp.npz)")
     parser.add_argument("--api-key", help="the service's API key (--url)")
-    parser.add_argument("--image-format", choices=("raw", "png", "jpeg"), default="raw",
+    parser.add_argument("--image-format", choices=IMAGE_FORMATS, default=ServiceTarget.image_format,
                         help="frame images: raw pixels (default: nothing to encode or decode), png (lossless, smaller) or jpeg")
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime threads of the in-process service (0: default)")
     parser.add_argument("--json", type=Path, required=True, help="write the per-method summary here")

@@ -39,7 +39,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from clients.sdk import APIError, FrameResult, ModelInfo, PlanFrame, ResWorldClient, RetryPolicy, frame_from_arrays
+from clients.sdk import IMAGE_FORMATS, APIError, FrameResult, ModelInfo, PlanFrame, ResWorldClient, RetryPolicy, frame_from_arrays
 from resworld.geometry import can_bus_matrix, can_bus_row
 from resworld_runtime.manifest import CAN_BUS_ROTATION_TEXT
 from resworld_drive.types import PLAN_INTERVAL_S, PLAN_STEPS, Planner, PlannerInput, check_plan
@@ -93,8 +93,8 @@ class ServiceTarget:
             raise ValueError("give exactly one of url (a running service) and model_dir (an export served in process)")
         if self.model_dir is not None and not (Path(self.model_dir) / "manifest.json").is_file():
             raise ValueError(f"model_dir: no manifest.json in {self.model_dir} (export a model first: resworld export)")
-        if self.image_format not in ("raw", "png", "jpeg"):
-            raise ValueError(f"image_format must be 'raw', 'png' or 'jpeg', got {self.image_format!r}")
+        if self.image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {', '.join(IMAGE_FORMATS)}, got {self.image_format!r}")
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.retries < 0:

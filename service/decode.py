@@ -206,5 +206,4 @@ def raw_pixels(
         raise InvalidInput(
             f"pixels.data has {len(data)} bytes; shape {shape} needs {height * width * 3}", field + ".data", code="bad_image"
         )
-    pixels = np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
-    return pixels if out is None else _into(pixels, out)
+    return _into(np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3), out)

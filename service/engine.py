@@ -184,7 +184,7 @@ class Engine:
         self._wrap_yaw = self.manifest.can_bus_wrap_yaw
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
         self._thread: threading.Thread | None = None
-        self._running = 0  # batches the worker thread runs now (0 or 1); read by idle
+        self._running = False  # the worker thread runs a batch now; read by idle
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -206,7 +206,7 @@ class Engine:
     @property
     def idle(self) -> bool:
         """No batch running and none waiting: the cores onnxruntime uses are free (a hint; it may change at once)."""
-        return self._running == 0 and self._queue.empty()
+        return not self._running and self._queue.empty()
 
     # ------------------------------------------------------------------ submission
 
@@ -261,11 +261,11 @@ class Engine:
                 batch.append(item)
             live = [p for p in batch if p.future.set_running_or_notify_cancel()]
             if live:
-                self._running = 1
+                self._running = True
                 try:
                     self._serve(live)
                 finally:
-                    self._running = 0
+                    self._running = False
             if stop:
                 return
 
