@@ -1,19 +1,20 @@
-"""Connection bounds that uvicorn and h11 do not keep: the HTTP/1.1 protocol ``resworld serve`` runs.
+"""Connection bounds that uvicorn and its HTTP parsers do not keep: the HTTP/1.1 protocol ``resworld serve`` runs.
 
-uvicorn's ``H11Protocol`` bounds a request head only while it is *incomplete*
-(``h11_max_incomplete_event_size``), so a 100 KB head in one write passes; it never
-times out a connection that has not finished (or begun) its first request head; it has
-no cap per client address; and h11 accepts ``Content-Length`` together with
-``Transfer-Encoding: chunked`` (the smuggling pair behind a proxy). :func:`protocol_class`
-returns a subclass for one ``Settings`` that adds, per connection:
+uvicorn never times out a connection that has not finished (or begun) its first request
+head, and it has no cap per client address. Its ``H11Protocol`` bounds a request head
+only while it is *incomplete* (``h11_max_incomplete_event_size``), so a 100 KB head in
+one write passes, and h11 accepts ``Content-Length`` together with
+``Transfer-Encoding: chunked`` (the smuggling pair behind a proxy); its
+``HttpToolsProtocol`` bounds no head at all. :func:`protocol_class` returns a subclass
+of either (``Settings.http_parser``) for one ``Settings`` that adds, per connection:
 
 - a cap on open connections, all and per client address (``max_connections``,
   ``max_connections_per_client``): the connection beyond it gets 503 and is closed;
 - a header deadline (``header_timeout_s``): a request head not complete this long after
   the connection opened, or after the head's first byte on a kept-alive connection,
   gets 408 and the connection is closed;
-- a head size limit (``max_header_bytes``) on the raw bytes h11 consumed for the head,
-  however they arrived: 431 and closed;
+- a head size limit (``max_header_bytes``) on the head's bytes however they arrived:
+  431 and closed;
 - ``Content-Length`` with ``Transfer-Encoding``: 400 and closed.
 
 Each refusal is the service's error envelope (``service/errors.py``) with
@@ -27,9 +28,13 @@ import json
 from typing import Any
 
 import h11
-from uvicorn.protocols.http.h11_impl import STATUS_PHRASES, H11Protocol
+import httptools
+from uvicorn.protocols.http.h11_impl import STATUS_PHRASES
 
 from service.settings import Settings
+
+
+AMBIGUOUS_FRAMING = "a request may carry Content-Length or Transfer-Encoding, not both"
 
 
 def refusal(status: int, code: str, message: str, headers: tuple[tuple[str, str], ...] = ()) -> bytes:
@@ -77,7 +82,7 @@ class GuardedConnection(h11.Connection):
             names = {name for name, _ in event.headers}
             if b"content-length" in names and b"transfer-encoding" in names:
                 # RFC 9112 6.3: a proxy and this server could frame such a body differently (smuggling)
-                self._refuse(400, "ambiguous_framing", "a request may carry Content-Length or Transfer-Encoding, not both")
+                self._refuse(400, "ambiguous_framing", AMBIGUOUS_FRAMING)
                 raise h11.RemoteProtocolError("Content-Length with Transfer-Encoding")
         return event
 
@@ -85,44 +90,111 @@ class GuardedConnection(h11.Connection):
         self.refusal = refusal(status, code, message)
 
 
-def protocol_class(settings: Settings) -> type[H11Protocol]:
+class _Connections:
+    """The open transports by client address, for the caps (one per ``protocol_class`` call).
+
+    A websocket upgrade swaps the protocol but keeps the transport, so it still counts
+    until it closes.
+    """
+
+    def __init__(self) -> None:
+        self.by_client: dict[str, set[asyncio.BaseTransport]] = {}
+
+    def count(self, client: str) -> tuple[int, int]:
+        """Open transports in all and from ``client`` (the closed ones forgotten on the way)."""
+        total = 0
+        for address in list(self.by_client):
+            live = {t for t in self.by_client[address] if not t.is_closing()}
+            if live:
+                self.by_client[address] = live
+            else:
+                del self.by_client[address]
+            total += len(live)
+        return total, len(self.by_client.get(client, ()))
+
+    def add(self, client: str, transport: asyncio.BaseTransport) -> None:
+        self.by_client.setdefault(client, set()).add(transport)
+
+
+class _Bounds:
+    """What both protocols add to uvicorn's: the caps on connection, the header deadline and
+    the close with a refusal. A protocol says whether a request head is incomplete
+    (:meth:`_head_incomplete`) and arms the deadline when a head begins."""
+
+    settings: Settings
+    open_connections: _Connections
+    loop: asyncio.AbstractEventLoop
+    transport: asyncio.Transport
+    client: tuple[str, int] | None
+    head_timer: asyncio.TimerHandle | None = None
+
+    def _admit(self, transport: asyncio.Transport) -> bool:
+        """Count the new connection, or refuse it (503, closed) past a cap; arms the deadline of its first head."""
+        settings = self.settings
+        client = self.client[0] if self.client else ""
+        total, mine = self.open_connections.count(client)
+        if total >= settings.max_connections or (settings.max_connections_per_client and mine >= settings.max_connections_per_client):
+            limit = "connections" if total >= settings.max_connections else "connections from this address"
+            retry = (("retry-after", str(settings.retry_after_s)),)
+            self._close_with(refusal(503, "too_many_connections", f"the server holds its limit of {limit}; retry later", retry))
+            return False
+        self.open_connections.add(client, transport)
+        self._arm_head_timer()
+        return True
+
+    def _head_incomplete(self) -> bool:
+        raise NotImplementedError
+
+    def _arm_head_timer(self) -> None:
+        if self.head_timer is None:
+            self.head_timer = self.loop.call_later(self.settings.header_timeout_s, self._head_timed_out)
+
+    def _disarm_head_timer(self) -> None:
+        if self.head_timer is not None:
+            self.head_timer.cancel()
+            self.head_timer = None
+
+    def _head_timed_out(self) -> None:
+        self.head_timer = None
+        if self._head_incomplete() and not self.transport.is_closing():
+            message = f"the request head did not arrive within {self.settings.header_timeout_s:g} s; the connection is closed"
+            self._close_with(refusal(408, "header_timeout", message))
+
+    def _close_with(self, reply: bytes) -> None:
+        self._disarm_head_timer()
+        if not self.transport.is_closing():
+            self.transport.write(reply)
+            self.transport.close()
+
+
+class _Refused(Exception):
+    """Raised from an httptools callback to stop the parse; the reply is the protocol's ``refusal``."""
+
+
+def protocol_class(settings: Settings) -> type[asyncio.Protocol]:
     """uvicorn's ``http`` protocol for ``settings``: ``uvicorn.run(app, http=protocol_class(settings))``.
 
-    The open transports are tracked here by client address (a websocket upgrade swaps
-    the protocol but keeps the transport, so it still counts until it closes).
+    ``settings.http_parser`` picks the parser under the bounds: ``httptools`` (llhttp, in C)
+    or ``h11`` (pure Python); both give the same refusals.
     """
-    open_by_client: dict[str, set[asyncio.BaseTransport]] = {}
+    connections = _Connections()
+    base = (_h11_protocol if settings.http_parser == "h11" else _httptools_protocol)()
+    return type(base.__name__, (base,), {"settings": settings, "open_connections": connections})
 
-    def count(client: str) -> tuple[int, int]:
-        total = 0
-        for address in list(open_by_client):
-            live = {t for t in open_by_client[address] if not t.is_closing()}
-            if live:
-                open_by_client[address] = live
-            else:
-                del open_by_client[address]
-            total += len(live)
-        return total, len(open_by_client.get(client, ()))
 
-    class ResWorldH11Protocol(H11Protocol):
-        """uvicorn's HTTP/1.1 protocol with the connection bounds of ``service.connections``."""
+def _h11_protocol() -> type[asyncio.Protocol]:
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class ResWorldH11Protocol(_Bounds, H11Protocol):
+        """uvicorn's h11 protocol with the connection bounds of ``service.connections``."""
 
         def __init__(self, *args: Any, **kwargs: Any):
             super().__init__(*args, **kwargs)
-            self.conn = GuardedConnection(settings.max_header_bytes)
-            self.head_timer: asyncio.TimerHandle | None = None
+            self.conn = GuardedConnection(self.settings.max_header_bytes)
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
-            client = self.client[0] if self.client else ""
-            total, mine = count(client)
-            if total >= settings.max_connections or (settings.max_connections_per_client and mine >= settings.max_connections_per_client):
-                limit = "connections" if total >= settings.max_connections else "connections from this address"
-                retry = (("retry-after", str(settings.retry_after_s)),)
-                self._close_with(refusal(503, "too_many_connections", f"the server holds its limit of {limit}; retry later", retry))
-                return
-            open_by_client.setdefault(client, set()).add(transport)
-            self._arm_head_timer()
+            self._admit(transport)
 
         def data_received(self, data: bytes) -> None:
             super().data_received(data)
@@ -143,25 +215,107 @@ def protocol_class(settings: Settings) -> type[H11Protocol]:
                 self.conn.refusal = refusal(400, "bad_request", "the request is not valid HTTP/1.1")
             self._close_with(self.conn.refusal)
 
-        def _arm_head_timer(self) -> None:
-            if self.head_timer is None:
-                self.head_timer = self.loop.call_later(settings.header_timeout_s, self._head_timed_out)
-
-        def _disarm_head_timer(self) -> None:
-            if self.head_timer is not None:
-                self.head_timer.cancel()
-                self.head_timer = None
-
-        def _head_timed_out(self) -> None:
-            self.head_timer = None
-            if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
-                message = f"the request head did not arrive within {settings.header_timeout_s:g} s; the connection is closed"
-                self._close_with(refusal(408, "header_timeout", message))
-
-        def _close_with(self, reply: bytes) -> None:
-            self._disarm_head_timer()
-            if not self.transport.is_closing():
-                self.transport.write(reply)
-                self.transport.close()
+        def _head_incomplete(self) -> bool:
+            return self.conn.their_state is h11.IDLE
 
     return ResWorldH11Protocol
+
+
+def _httptools_protocol() -> type[asyncio.Protocol]:
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    class ResWorldHttpToolsProtocol(_Bounds, HttpToolsProtocol):
+        """uvicorn's httptools protocol with the connection bounds of ``service.connections``.
+
+        The head is measured as llhttp hands it over: while it is incomplete, every byte
+        received since it began (llhttp gives a header to the callbacks only once it is
+        whole, so a trickled one is counted as it arrives); once complete, its request
+        line and header fields as parsed (method, target, version and each ``name: value``
+        with their line ends), which leaves out only optional whitespace. llhttp refuses
+        ``Content-Length`` with ``Transfer-Encoding`` itself (RFC 9112 6.3); its error is
+        answered with the same refusal as h11's.
+        """
+
+        def __init__(self, *args: Any, **kwargs: Any):
+            super().__init__(*args, **kwargs)
+            self.head_done = False  # the current request's head is complete (False between requests)
+            self.head_received = 0  # bytes received since the current head began, while it is incomplete
+            self.head_bytes = 0  # the current head's parsed bytes so far
+            self.refusal: bytes | None = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self._admit(transport)
+
+        def data_received(self, data: bytes) -> None:
+            if self.transport.is_closing():
+                return
+            begun = self.head_received
+            self._feed(data)
+            if self.transport.is_closing() or self.head_done or self.transport.get_protocol() is not self:
+                return
+            if self.head_received or begun:  # a head begun in this write or before and still incomplete
+                self.head_received = begun + len(data)
+                if self.head_received > self.settings.max_header_bytes:
+                    self._close_with(refusal(
+                        431, "header_too_large", f"the request head exceeds {self.settings.max_header_bytes} bytes"
+                    ))
+
+        def _feed(self, data: bytes) -> None:
+            """uvicorn's ``data_received``, with llhttp's reason for a refusal kept."""
+            self._unset_keepalive_if_required()
+            try:
+                self.parser.feed_data(data)
+            except httptools.HttpParserError as exc:
+                if self.refusal is None and "can't be present with" in str(exc):  # llhttp's words for the CL + TE pair
+                    self.refusal = refusal(400, "ambiguous_framing", AMBIGUOUS_FRAMING)
+                self.send_400_response(str(exc))
+            except httptools.HttpParserUpgrade:
+                if self._should_upgrade():
+                    self.handle_websocket_upgrade()
+                else:
+                    self._unsupported_upgrade_warning()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._disarm_head_timer()
+            super().connection_lost(exc)
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self.head_done, self.head_received = False, 1
+            self.head_bytes = len(b" HTTP/1.1\r\n\r\n")  # the request line's separators and the head's end
+            self._arm_head_timer()  # a head begun (the idle wait before it is timeout_keep_alive's)
+
+        def on_url(self, url: bytes) -> None:
+            super().on_url(url)
+            self.head_bytes += len(url)
+
+        def on_header(self, name: bytes, value: bytes) -> None:
+            super().on_header(name, value)
+            self.head_bytes += len(name) + len(value) + 4  # ": " and the line end
+
+        def on_headers_complete(self) -> None:
+            head = self.head_bytes + len(self.parser.get_method())
+            if head > self.settings.max_header_bytes:
+                self._refuse(431, "header_too_large", f"the request head has {head} bytes; the limit is {self.settings.max_header_bytes}")
+            self.head_done, self.head_received = True, 0
+            self._disarm_head_timer()
+            super().on_headers_complete()
+
+        def on_message_complete(self) -> None:
+            super().on_message_complete()
+            self.head_done = False
+
+        def send_400_response(self, msg: str) -> None:
+            if self.refusal is None:
+                self.refusal = refusal(400, "bad_request", "the request is not valid HTTP/1.1")
+            self._close_with(self.refusal)
+
+        def _refuse(self, status: int, code: str, message: str) -> None:
+            self.refusal = refusal(status, code, message)
+            raise _Refused(message)  # llhttp stops and raises HttpParserCallbackError: send_400_response sends it
+
+        def _head_incomplete(self) -> bool:
+            return not self.head_done
+
+    return ResWorldHttpToolsProtocol

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import socket
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -134,6 +135,11 @@ class Settings(BaseSettings):
     )
 
     # --- connections (service/connections.py; docs/api.md, "Slow and hostile clients")
+    http_parser: Literal["httptools", "h11"] = Field(
+        "httptools",
+        description="the HTTP/1.1 parser under the connection bounds: httptools (llhttp, in C) or h11 (pure Python, "
+        "slower by about 0.3 ms a request); both give the same refusals",
+    )
     header_timeout_s: float = Field(
         5.0, gt=0, description="a request head not complete this long after the connection opened (or its first byte) gets 408 and is closed"
     )

@@ -72,14 +72,17 @@ def test_serve_takes_its_settings_from_the_environment(monkeypatch, tmp_path):
     assert (s.model_dir, s.port, s.host) == (other, 9002, "0.0.0.0")
 
 
-def test_serve_wires_the_connection_bounds_into_uvicorn(tmp_path):
+@pytest.mark.parametrize("parser", ["httptools", "h11"])
+def test_serve_wires_the_connection_bounds_into_uvicorn(tmp_path, parser):
     import uvicorn
     from uvicorn.protocols.http.h11_impl import H11Protocol
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
     from service.cli import uvicorn_options
     from service.connections import GuardedConnection
 
-    settings = Settings(model_dir=tmp_path, max_header_bytes=8192, keep_alive_timeout_s=3.0, max_body_bytes=1000, max_inflight_bytes=1000)
+    settings = Settings(model_dir=tmp_path, max_header_bytes=8192, keep_alive_timeout_s=3.0, max_body_bytes=1000,
+                        max_inflight_bytes=1000, http_parser=parser)
     options = uvicorn_options(settings)
 
     async def app(scope, receive, send):  # uvicorn needs an app to build its config; none is called here
@@ -87,14 +90,17 @@ def test_serve_wires_the_connection_bounds_into_uvicorn(tmp_path):
 
     config = uvicorn.Config(app, **options)
     config.load()
-    assert issubclass(config.http_protocol_class, H11Protocol) and config.http_protocol_class is not H11Protocol
+    base = H11Protocol if parser == "h11" else HttpToolsProtocol
+    assert issubclass(config.http_protocol_class, base) and config.http_protocol_class is not base
     assert (config.h11_max_incomplete_event_size, config.timeout_keep_alive, config.ws_max_size) == (8192, 3.0, 1000)
     loop = asyncio.new_event_loop()  # the protocol binds to a loop; a test worker may have none current
     try:
         protocol = config.http_protocol_class(config=config, server_state=uvicorn.server.ServerState(), app_state={}, _loop=loop)
     finally:
         loop.close()
-    assert isinstance(protocol.conn, GuardedConnection) and protocol.conn.max_header_bytes == 8192
+    assert protocol.settings.max_header_bytes == 8192
+    if parser == "h11":
+        assert isinstance(protocol.conn, GuardedConnection) and protocol.conn.max_header_bytes == 8192
 
 
 def test_serve_without_a_model_names_both_ways_to_give_one(monkeypatch):

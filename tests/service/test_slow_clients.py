@@ -45,9 +45,10 @@ SLOW = {
 GOOD = "127.0.0.2"  # the well-behaved client's address
 
 
-@pytest.fixture(scope="module")
-def server(warp_model):
-    with ServerProcess(warp_model.model_dir, SLOW) as srv:
+@pytest.fixture(scope="module", params=["httptools", "h11"])
+def server(request, warp_model):
+    """A server on each HTTP parser: both must keep every bound (service/connections.py)."""
+    with ServerProcess(warp_model.model_dir, {**SLOW, "RESWORLD_HTTP_PARSER": request.param}) as srv:
         yield srv
 
 
