@@ -72,7 +72,8 @@ class Step:
 
 # each step switches one more fast path on; the last one is the shipped defaults (service/settings.py)
 REFERENCE = {"vectorised_checks": False, "fast_digest": False, "inline_decode_max_pixels": 0, "inline_parse_max_bytes_msgpack": 256 * 1024,
-             "digest_while_running": False, "inline_decode_threads": 1, "calibration_cache_size": 0}
+             "digest_while_running": False, "inline_decode_threads": 1, "calibration_cache_size": 0,
+             "http_parser": "h11"}
 STEPS: tuple[Step, ...] = (
     Step("reference", "reference path (per-camera checks, generic digest, decode pool, msgpack over 256 KiB parsed off the loop)", {}),
     Step("vectorised_checks", "+ vectorised camera checks", {"vectorised_checks": True}),
@@ -81,7 +82,8 @@ STEPS: tuple[Step, ...] = (
     Step("inline_parse", "+ msgpack up to 4 MiB parsed on the loop", {"inline_parse_max_bytes_msgpack": 4 * 1024 * 1024}),
     Step("digest_while_running", "+ replay digest while the engine runs", {"digest_while_running": True}),
     Step("inline_decode_threads", "+ two threads decode an inline frame's cameras", {"inline_decode_threads": 2}),
-    Step("calibration_cache", "+ a calibration seen lately is not checked again (= shipped defaults)", {"calibration_cache_size": 256}),
+    Step("calibration_cache", "+ a calibration seen lately is not checked again", {"calibration_cache_size": 256}),
+    Step("httptools", "+ httptools parses HTTP instead of h11 (= shipped defaults)", {"http_parser": "httptools"}),
 )
 IMAGE_FORMATS = {"jpeg": "msgpack, binary JPEG", "raw": "msgpack, raw pixels"}
 TRANSPORTS = {
@@ -117,6 +119,7 @@ class OverheadConfig:
     load_sessions: int = 8  # websocket sessions of the load measured per step in the first load_rounds rounds (0: none)
     load_rounds: int = 4
     load_s: float = 4.0  # seconds of load per step and round
+    timeline_rounds: int = 4  # rounds streamed into the instrumented shipped server (bench/serve_timeline.py; 0: none)
 
     def __post_init__(self) -> None:
         problems = []
@@ -124,6 +127,8 @@ class OverheadConfig:
             problems.append("rounds, frames and floor_requests must be >= 1")
         if self.threads < 0:
             problems.append("threads must be >= 0")
+        if self.timeline_rounds < 0:
+            problems.append("timeline_rounds must be >= 0")
         if self.load_sessions < 0 or self.load_rounds < 0 or self.load_s <= 0:
             problems.append("load_sessions and load_rounds must be >= 0 and load_s > 0")
         known = [s.key for s in STEPS]
@@ -369,6 +374,7 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
                 floors[step.key].append(_floor(client, cfg.floor_requests))
                 if load_bodies and r < cfg.load_rounds:
                     loads[step.key].append(_load(server, f"load-r{r}-{step.key}", load_bodies, cfg.load_sessions, cfg.load_s))
+    timeline = measure_timeline(cfg, wire, warm, log) if cfg.timeline_rounds else None
     rows = [_row(step, f, samples[(step.key, f, t)], floors[step.key], cpu[(step.key, f, t)], t)
             for t in cfg.transports for f in cfg.image_formats for step in steps]
     return {
@@ -385,7 +391,67 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
         "target": _target(rows),
         "targets": _targets(rows),
         "load": _load_rows(steps, loads, cfg, load_format) if load_bodies else None,
+        "timeline": timeline,
     }
+
+
+def measure_timeline(cfg: OverheadConfig, wire: dict[str, list[Any]], warm: list[Any], log: Callable[[str], None]) -> dict[str, Any]:
+    """Where a shipped frame's time goes: the same frames, one at a time, into one server with stage marks
+    (``bench/serve_timeline.py``), ``timeline_rounds`` rounds alternating the transports' order; per transport and
+    image format the median of each stage, of the span from the first mark to the reply's last byte, of the client's
+    latency and of the model's time (each session's first frame excluded)."""
+    import tempfile
+
+    from bench.serve_timeline import STAGES
+    from resworld_fleet.process import ServerProcess
+
+    settings = {"RESWORLD_INTRA_OP_THREADS": str(cfg.threads)}  # the shipped defaults otherwise
+    with tempfile.TemporaryDirectory(prefix="resworld-timeline-") as tmp, ExitStack() as stack:
+        out = Path(tmp) / "timeline.jsonl"
+        launcher = [sys.executable, "-m", "bench.serve_timeline", "--out", str(out), "--"]
+        log("overhead: starting the instrumented server of the shipped defaults (timeline)")
+        server = stack.enter_context(ServerProcess(cfg.model_dir, settings, launcher=launcher))
+        client = stack.enter_context(httpx.Client(base_url=server.url, timeout=120.0))
+        for transport in cfg.transports:
+            _session(server, client, transport, f"warm-timeline-{transport}", _bodies(warm[:2], f"warm-timeline-{transport}", transport))
+        sent: dict[str, tuple[str, str, list[dict[str, float]]]] = {}  # session -> (format, transport, client rows)
+        for r in range(cfg.timeline_rounds):
+            log(f"overhead: timeline round {r + 1}/{cfg.timeline_rounds}")
+            for image_format in cfg.image_formats:
+                for transport in (cfg.transports if r % 2 == 0 else cfg.transports[::-1]):
+                    session_id = f"timeline-r{r}-{image_format}-{transport}"
+                    rows, _ = _session(server, client, transport, session_id, _bodies(wire[image_format], session_id, transport))
+                    sent[session_id] = (image_format, transport, rows)
+        marked: dict[str, list[dict[str, Any]]] = {}
+        for line in out.read_text().splitlines():
+            row = json.loads(line)
+            marked.setdefault(row["session"], []).append(row)
+    paths = []
+    for image_format in cfg.image_formats:
+        for transport in cfg.transports:
+            frames = []
+            for session_id, (f, t, rows) in sent.items():
+                if (f, t) != (image_format, transport):
+                    continue
+                lines = marked.get(session_id, [])
+                if len(lines) != len(rows):
+                    raise RuntimeError(f"timeline: {len(lines)} marked replies for the {len(rows)} frames of {session_id}")
+                frames += [(q, m) for q, m in zip(rows[1:], lines[1:])]
+            stages = [stage for _, _, stage in STAGES if stage in frames[0][1]["stages"]]
+            stages = list(dict.fromkeys(stages))
+            paths.append({
+                "transport": transport,
+                "image_format": image_format,
+                "frames": len(frames),
+                "stages": {stage: _med([m["stages"][stage] for _, m in frames]) for stage in stages},
+                "model_ms": _med([m["model_ms"] for _, m in frames]),
+                "span_ms": _med([m["span_ms"] for _, m in frames]),
+                "client_ms": _med([q["client_ms"] for q, _ in frames]),
+                "exchange_ms": _med([q["client_ms"] - m["span_ms"] for q, m in frames]),
+                "overhead_ms": _med([q["client_ms"] - m["model_ms"] for q, m in frames]),
+                "server_ms": _med([m["span_ms"] - m["model_ms"] for _, m in frames]),
+            })
+    return {"rounds": cfg.timeline_rounds, "paths": paths}
 
 
 def _med(values) -> float:
@@ -596,6 +662,9 @@ STEP_NOTES = {
     "calibration_cache": "a frame whose cameras' calibration is bit for bit one of the last 256 that passed the "
     "vectorised checks skips them (`service.validation.CheckedCalibrations`): a session's cameras rarely change, so "
     "after its first frame only the pose, the images and the rest are checked",
+    "httptools": "uvicorn's httptools protocol (llhttp, in C) parses each HTTP request instead of its h11 one (pure "
+    "Python), under the same connection bounds (`service.connections`, `Settings.http_parser`); it changes only the "
+    "HTTP path: the head, the body's arrival in chunks and the reply's write",
 }
 
 
@@ -716,10 +785,39 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     for key, note in STEP_NOTES.items():
         if key in labels:
             lines.append(f"- `{key}` ({labels[key]}): {note}.")
-    lines += ["", PROFILE_NOTE, "", TIMELINE_NOTE]
+    lines += ["", PROFILE_NOTE]
+    if doc.get("timeline"):
+        lines += ["", *timeline_markdown(doc["timeline"])]
     if "websocket" in transports:
         lines += ["", STREAM_NOTE]
     return "\n".join(lines) + "\n"
+
+
+def timeline_markdown(timeline: dict[str, Any]) -> list[str]:
+    """The stage table of :func:`measure_timeline`: one column per transport and image format."""
+    paths = timeline["paths"]
+    stages = list(dict.fromkeys(stage for p in paths for stage in p["stages"]))
+    head = " | ".join(f"{TRANSPORTS[p['transport']].split(' ')[0]}, {p['image_format']}" for p in paths)
+    lines = [
+        f"Where a shipped frame's time goes (`bench/serve_timeline.py`): the shipped defaults in one more server with "
+        f"`time.perf_counter` marks around each stage of the request path, the same frames one at a time, "
+        f"rounds: {timeline['rounds']}, medians over {', '.join(str(p['frames']) for p in paths)} frames, ms. A stage "
+        "runs from one mark to the next; for HTTP the first is the protocol's first byte of the request, for the "
+        "websocket the whole message handed to the route. The span ends when the reply's last byte is handed to the "
+        "transport; exchange and client = client latency - span (the bytes on the loopback, the websocket framing, "
+        "the client library). The marks cost a few microseconds each, so these add up to a little more than the "
+        "overhead of the step tables:",
+        "",
+        f"| stage | {head} |",
+        "|---|" + "---|" * len(paths),
+    ]
+    for stage in stages:
+        lines.append(f"| {stage} | " + " | ".join(_f(p["stages"].get(stage)) if stage in p["stages"] else "-" for p in paths) + " |")
+    for key, label in (("model_ms", "model (image + bev + head)"), ("server_ms", "**in the server** (span - model)"),
+                       ("exchange_ms", "**exchange and client**"), ("overhead_ms", "**overhead** (client - model)"),
+                       ("client_ms", "client latency")):
+        lines.append(f"| {label} | " + " | ".join(_f(p[key]) for p in paths) + " |")
+    return lines
 
 
 # a profile of the reference path under this run's request loop; see docs/architecture.md, "Request path"
@@ -735,28 +833,12 @@ PROFILE_NOTE = (
     "checks take 0.17 ms for six cameras and the digest 0.17 ms. The shipped path under `py-spy record --gil` (the "
     "time some thread held the GIL): the plan route 27 % (validation and decoding 16 %), h11 parsing the request 6.6 %, "
     "the reply through the middleware 7 %, the commit 5 %, body parsing 3.7 %, the hand-over to the engine queue 2.9 %, "
-    "the engine thread's Python around onnxruntime 12 %. What is left is mostly fixed per request: the HTTP exchange "
-    "(h11 and Starlette on the server, httpx in the client; an empty `GET /healthz` is the floor), six JPEG decodes, "
-    "and the engine hop, which stays because inference never runs on the event loop."
+    "the engine thread's Python around onnxruntime 12 %. What was left is mostly fixed per request: the HTTP exchange "
+    "(h11, since replaced by httptools, and Starlette on the server, httpx in the client; an empty `GET /healthz` is the "
+    "floor), six JPEG decodes, and the engine hop, which stays because inference never runs on the event loop; the "
+    "stage table below has where the shipped path's time goes now."
 )
 
-
-# the websocket path's per-message cost, profiled on a real server (see the route's docstring, service/routes/stream.py)
-TIMELINE_NOTE = (
-    "Where a shipped frame's time goes now (tiny, the websocket stream, one frame at a time, 96 frames into one server, "
-    "`time.perf_counter` marks around each stage inside it, medians of the last 36; the machine otherwise idle, model "
-    "23.2 ms for raw pixels and 26.1 ms for JPEG). Raw pixels, 2.55 ms in all: parsing the message 0.19 ms, the checks "
-    "and the pixel copies 0.40, session lock, order and admission 0.11, the hand-over to the engine thread 0.14 and "
-    "back 0.20, the finiteness check and the new history 0.09, the commit with the reply's models 0.22, the replies' "
-    "bookkeeping and metrics 0.08, encoding 0.05, sending 0.09: 1.57 ms in the server, about 1.0 ms in the websocket "
-    "exchange and the client. JPEG, 3.26 ms in all: the same path with 1.26 ms for the checks and six decodes (two "
-    "threads) and a 58 KB message, which leaves about 0.6 ms to the exchange. What is left is fixed per frame and "
-    "spread thin: the two thread hand-overs (0.34 ms, a wake-up of a sleeping thread each way; inference never runs on "
-    "the event loop), the exchange of a 442 KB message, and some ten Python stages of 0.05 to 0.2 ms each, slower than "
-    "the same code timed alone (the vectorised checks: 0.12 ms alone, 0.37 ms in the planner in process, just "
-    "after onnxruntime ran). The parse and the per-camera copies (0.19 + 0.40 ms for raw pixels) are what a frame format "
-    "carrying the six cameras' pixels as one block would cut."
-)
 
 STREAM_NOTE = (
     "The websocket stream under the same profiler (tiny, msgpack + JPEG, one frame at a time, shipped defaults, "
@@ -794,6 +876,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"websocket sessions of the throughput load per step (default {d.load_sessions}, smoke 2; 0: no load)")
     parser.add_argument("--load-rounds", type=int, default=d.load_rounds, help=f"rounds that measure the load (default {d.load_rounds})")
     parser.add_argument("--load-s", type=float, default=None, help=f"seconds of load per step and round (default {d.load_s:g}, smoke 0.5)")
+    parser.add_argument("--timeline-rounds", type=int, default=None,
+                        help=f"rounds into the instrumented server of the stage table (default {d.timeline_rounds}, smoke 1; 0: none)")
     parser.add_argument("--smoke", action="store_true", help="2 rounds of 2 frames: a check of the code, not a measurement")
     parser.add_argument("--write-docs", action="store_true", help=f"rewrite the committed {DOCS_MARKDOWN} section and {DOCS_JSON}")
     parser.add_argument("--json", type=Path, default=None, help=f"write the run here (--write-docs: {DOCS_JSON})")
@@ -815,6 +899,7 @@ def config_from_args(args: argparse.Namespace) -> OverheadConfig:
         load_sessions=args.load_sessions if args.load_sessions is not None else (2 if args.smoke else d.load_sessions),
         load_rounds=args.load_rounds,
         load_s=args.load_s if args.load_s is not None else (0.5 if args.smoke else d.load_s),
+        timeline_rounds=args.timeline_rounds if args.timeline_rounds is not None else (1 if args.smoke else d.timeline_rounds),
         threads=args.threads,
         steps=tuple(args.steps),
         image_formats=tuple(args.image_formats),
@@ -854,6 +939,8 @@ def command_line(args: argparse.Namespace, cfg: OverheadConfig) -> str:
     d = OverheadConfig(smoke=cfg.smoke, load_sessions=2, load_s=0.5) if cfg.smoke else OverheadConfig()  # what --smoke sets
     if (cfg.load_sessions, cfg.load_rounds, cfg.load_s) != (d.load_sessions, d.load_rounds, d.load_s):
         parts += ["--load-sessions", str(cfg.load_sessions), "--load-rounds", str(cfg.load_rounds), "--load-s", f"{cfg.load_s:g}"]
+    if cfg.timeline_rounds != (1 if cfg.smoke else d.timeline_rounds):
+        parts += ["--timeline-rounds", str(cfg.timeline_rounds)]
     json_path, page = output_paths(args)
     if not args.write_docs or json_path != DOCS_JSON:
         parts += ["--json", str(json_path)]

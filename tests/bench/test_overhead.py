@@ -68,6 +68,17 @@ def test_the_run_writes_its_json(smoke):
     assert doc["target"]["step"] == LAST and doc["target"]["verdict"] is None
     assert doc["target"]["transport"] == "http"
     assert doc["command"].startswith("resworld bench overhead --smoke ")
+    # the stage timeline of the instrumented shipped server: one round, every path, each session's first frame out
+    timeline = doc["timeline"]
+    assert timeline["rounds"] == 1
+    assert [(p["transport"], p["image_format"]) for p in timeline["paths"]] == [("http", "jpeg"), ("websocket", "jpeg")]
+    http_path, ws_path = timeline["paths"]
+    assert http_path["frames"] == ws_path["frames"] == 2
+    assert list(http_path["stages"])[:3] == ["head (parse, task start)", "middleware, routing and auth", "body arrival"]
+    assert "body arrival" not in ws_path["stages"] and list(ws_path["stages"])[0] == "parse"
+    for p in timeline["paths"]:
+        assert p["model_ms"] > 0 and p["span_ms"] > p["model_ms"] and p["client_ms"] > p["span_ms"]
+        assert all(v >= 0 for v in p["stages"].values())
 
 
 def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
@@ -83,6 +94,7 @@ def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
     assert f"step `{LAST}`, HTTP `POST /v1/plan`, msgpack, binary JPEG:" in text  # the target names what it is for
     assert overhead.STREAM_NOTE in text
     assert "Throughput under load, each step's server: 2 websocket sessions at once" in text
+    assert "| stage | HTTP, jpeg | websocket, jpeg |" in text and "| body arrival | " in text
     assert doc["command"] in text
 
 
