@@ -143,6 +143,8 @@ class _Bounds:
         return True
 
     def _head_incomplete(self) -> bool:
+        """True while a request head has begun (or none has yet on a new connection) and is not complete: each
+        protocol answers from its parser's state."""
         raise NotImplementedError
 
     def _arm_head_timer(self) -> None:
@@ -239,7 +241,9 @@ def _httptools_protocol() -> type[asyncio.Protocol]:
         def __init__(self, *args: Any, **kwargs: Any):
             super().__init__(*args, **kwargs)
             self.head_done = False  # the current request's head is complete (False between requests)
-            self.head_received = 0  # bytes received since the current head began, while it is incomplete
+            self.head_begun = False  # a request head has begun and is not complete yet
+            self.head_received = 0  # bytes received for that head so far (its writes, whole)
+            self.head_carried = 0  # of them, those from writes before the one being parsed
             self.head_bytes = 0  # the current head's parsed bytes so far
             self.refusal: bytes | None = None
 
@@ -250,12 +254,12 @@ def _httptools_protocol() -> type[asyncio.Protocol]:
         def data_received(self, data: bytes) -> None:
             if self.transport.is_closing():
                 return
-            begun = self.head_received
+            self.head_carried = self.head_received  # an incomplete head's bytes from earlier writes
             self._feed(data)
-            if self.transport.is_closing() or self.head_done or self.transport.get_protocol() is not self:
+            if self.transport.is_closing() or self.transport.get_protocol() is not self:
                 return
-            if self.head_received or begun:  # a head begun in this write or before and still incomplete
-                self.head_received = begun + len(data)
+            if self.head_begun:  # begun in this write or before, and still incomplete
+                self.head_received = self.head_carried + len(data)
                 if self.head_received > self.settings.max_header_bytes:
                     self._close_with(refusal(
                         431, "header_too_large", f"the request head exceeds {self.settings.max_header_bytes} bytes"
@@ -282,7 +286,7 @@ def _httptools_protocol() -> type[asyncio.Protocol]:
 
         def on_message_begin(self) -> None:
             super().on_message_begin()
-            self.head_done, self.head_received = False, 1
+            self.head_done, self.head_begun, self.head_received, self.head_carried = False, True, 0, 0
             self.head_bytes = len(b" HTTP/1.1\r\n\r\n")  # the request line's separators and the head's end
             self._arm_head_timer()  # a head begun (the idle wait before it is timeout_keep_alive's)
 
@@ -298,7 +302,7 @@ def _httptools_protocol() -> type[asyncio.Protocol]:
             head = self.head_bytes + len(self.parser.get_method())
             if head > self.settings.max_header_bytes:
                 self._refuse(431, "header_too_large", f"the request head has {head} bytes; the limit is {self.settings.max_header_bytes}")
-            self.head_done, self.head_received = True, 0
+            self.head_done, self.head_begun, self.head_received = True, False, 0
             self._disarm_head_timer()
             super().on_headers_complete()
 
