@@ -382,7 +382,8 @@ def measure(cfg: OverheadConfig, log: Callable[[str], None] = print) -> dict[str
         "duration_s": time.perf_counter() - t0,
         "smoke": cfg.smoke,
         "config": {k: (str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                    "wake": wake_probe(idle_s=_med([r["model_ms"] for r in rows]) / 1e3, repeats=10 if cfg.smoke else 100)},
         "steps": [{"key": s.key, "label": s.label, "settings": step_settings(index[s.key])} for s in steps],
         "rows": rows,
         "deltas": _deltas(rows),
@@ -452,6 +453,38 @@ def measure_timeline(cfg: OverheadConfig, wire: dict[str, list[Any]], warm: list
                 "server_ms": _med([m["span_ms"] - m["model_ms"] for _, m in frames]),
             })
     return {"rounds": cfg.timeline_rounds, "paths": paths}
+
+
+def _python_work() -> int:
+    """A fixed piece of pure Python (no memory traffic to speak of): the probe of :func:`wake_probe`."""
+    x = 0
+    for i in range(500):
+        x += i * i
+    return x
+
+
+def wake_probe(idle_s: float, repeats: int = 100, clock: Callable[[], float] = time.perf_counter,
+               sleep: Callable[[float], None] = time.sleep) -> dict[str, float]:
+    """How fast this thread runs Python right after sleeping ``idle_s`` (a model run's length) against on a busy core.
+
+    The service's thread sleeps while the engine runs a frame and does its stages after the run as soon as it wakes;
+    where an idle core comes back slowly (a virtual machine's halted vCPU, a low clock), those stages run slower than
+    the same code timed in a loop. Medians of ``repeats`` timings of :func:`_python_work` each way, microseconds.
+    """
+    def timed() -> float:
+        start = clock()
+        _python_work()
+        return (clock() - start) * 1e6
+
+    for _ in range(repeats):  # the busy core: back to back
+        timed()
+    hot = [timed() for _ in range(repeats)]
+    after = []
+    for _ in range(repeats):
+        sleep(idle_s)
+        after.append(timed())
+    h, a = _med(hot), _med(after)
+    return {"idle_ms": idle_s * 1e3, "hot_us": h, "after_idle_us": a, "ratio": a / h}
 
 
 def _med(values) -> float:
@@ -788,6 +821,15 @@ def markdown(doc: dict[str, Any], command: str) -> str:
     lines += ["", PROFILE_NOTE]
     if doc.get("timeline"):
         lines += ["", *timeline_markdown(doc["timeline"])]
+    wake = doc["machine"].get("wake")
+    if wake:
+        lines += ["", f"Why the stages after the model run cost more here than the same code timed alone: on this machine "
+                  f"a fixed piece of pure Python (`bench.overhead.wake_probe`) takes {wake['hot_us']:.1f} us back to back "
+                  f"and {wake['after_idle_us']:.1f} us ({wake['ratio']:.1f}x) right after its thread slept "
+                  f"{wake['idle_ms']:.1f} ms, this run's model time. The service's event loop sleeps while the engine "
+                  "runs a frame and does the hand-over back, the commit, the reply and its sending as soon as it wakes, "
+                  "on a core that comes back slowly (a virtual machine's vCPU halted while idle), so the overhead's "
+                  "share is a property of the machine as much as of the code."]
     if "websocket" in transports:
         lines += ["", STREAM_NOTE]
     return "\n".join(lines) + "\n"
@@ -802,10 +844,10 @@ def timeline_markdown(timeline: dict[str, Any]) -> list[str]:
         f"Where a shipped frame's time goes (`bench/serve_timeline.py`): the shipped defaults in one more server with "
         f"`time.perf_counter` marks around each stage of the request path, the same frames one at a time, "
         f"rounds: {timeline['rounds']}, medians over {', '.join(str(p['frames']) for p in paths)} frames, ms. A stage "
-        "runs from one mark to the next; for HTTP the first is the protocol's first byte of the request, for the "
-        "websocket the whole message handed to the route. The span ends when the reply's last byte is handed to the "
-        "transport; exchange and client = client latency - span (the bytes on the loopback, the websocket framing, "
-        "the client library). The marks cost a few microseconds each, so these add up to a little more than the "
+        "runs from one mark to the next; the first is the first byte of the request (HTTP) or of the message "
+        "(websocket) in uvicorn's protocol. The span ends when the reply's last byte is handed to the "
+        "transport; exchange and client = client latency - span (the client library, the bytes on the loopback "
+        "before the first one arrives and after the last one leaves). The marks cost a few microseconds each, so these add up to a little more than the "
         "overhead of the step tables:",
         "",
         f"| stage | {head} |",

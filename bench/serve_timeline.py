@@ -6,8 +6,9 @@ request path and appends one JSON line per answered plan request or stream messa
 reports it) and the milliseconds between consecutive marks (:data:`STAGES`). The marks
 wrap the service's own functions from outside (the route's body read, parse and reply
 encoding, ``PlanService._decode`` and ``_commit``, ``Engine.submit`` and
-``run_batch``, the websocket send, the HTTP protocol's first byte and the reply's last
-one), so the service runs its shipped code; the wrappers add a few microseconds per mark.
+``run_batch``, the websocket send, the first byte of a request or message in uvicorn's
+HTTP and websocket protocols, and an HTTP reply's last one), so the service runs its
+shipped code; the wrappers add a few microseconds per mark.
 
 One request at a time only: the marks of a request are kept until its reply is out, and
 a second request in flight would mix its marks in. ``resworld bench overhead`` streams
@@ -28,6 +29,7 @@ RUN = "batch assembly and outputs (run - model)"
 # (mark before, mark after, stage): a stage is the time between two marks; a transport uses the stages whose marks it sets
 STAGES: tuple[tuple[str, str, str], ...] = (
     ("first_byte", "app", "head (parse, task start)"),
+    ("first_byte", "received", "message arrival (frames, unmasking)"),
     ("app", "route", "middleware, routing and auth"),
     ("route", "body", "body arrival"),
     ("body", "parsed", "parse"),
@@ -45,7 +47,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
 )
 MARKS = {"http": ("first_byte", "app", "route", "body", "parsed", "decoded", "submit", "run_start", "run_end", "resumed", "commit",
                   "committed", "encode", "encoded", "sent"),
-         "websocket": ("received", "parsed", "decoded", "submit", "run_start", "run_end", "resumed", "commit", "committed",
+         "websocket": ("first_byte", "received", "parsed", "decoded", "submit", "run_start", "run_end", "resumed", "commit", "committed",
                        "encode", "encoded", "sent")}
 
 
@@ -159,17 +161,30 @@ def instrument(timeline: Timeline) -> None:
     protocol_class = connections.protocol_class
 
     def timed_protocol_class(settings: Any) -> type:
-        base = protocol_class(settings)
-
-        class Timed(base):  # type: ignore[misc, valid-type]
-            def data_received(self, data: bytes) -> None:
-                if not timeline.marks:
-                    timeline.mark("first_byte")
-                super().data_received(data)
-
-        return Timed
+        return _marking_first_byte(protocol_class(settings), timeline)
 
     connections.protocol_class = timed_protocol_class
+
+
+def _marking_first_byte(base: type, timeline: Timeline) -> type:
+    """``base`` (a uvicorn protocol) that marks the first byte of a request or message: the first bytes received
+    while no request is in flight."""
+
+    class Timed(base):  # type: ignore[misc, valid-type]
+        def data_received(self, data: bytes) -> None:
+            if not timeline.marks:
+                timeline.mark("first_byte")
+            super().data_received(data)
+
+    return Timed
+
+
+def timed_ws_protocol(timeline: Timeline) -> type:
+    """uvicorn's websocket protocol (the one ``ws="auto"`` picks), marking a message's first byte."""
+    from uvicorn.config import WS_PROTOCOLS
+    from uvicorn.importer import import_from_string
+
+    return _marking_first_byte(import_from_string(WS_PROTOCOLS["auto"]), timeline)
 
 
 def _app_with_reply_mark(app: Any, timeline: Timeline) -> Any:
@@ -208,7 +223,8 @@ def main(argv: list[str]) -> int:
     serve_cli.add_arguments(serve)
     settings = serve_cli.settings_from_args(serve.parse_args(rest))
     serve_cli.configure_logging(settings.log_level)
-    uvicorn.run(_app_with_reply_mark(create_app(settings), timeline), **serve_cli.uvicorn_options(settings))
+    options = {**serve_cli.uvicorn_options(settings), "ws": timed_ws_protocol(timeline)}
+    uvicorn.run(_app_with_reply_mark(create_app(settings), timeline), **options)
     return 0
 
 

@@ -75,7 +75,7 @@ def test_the_run_writes_its_json(smoke):
     http_path, ws_path = timeline["paths"]
     assert http_path["frames"] == ws_path["frames"] == 2
     assert list(http_path["stages"])[:3] == ["head (parse, task start)", "middleware, routing and auth", "body arrival"]
-    assert "body arrival" not in ws_path["stages"] and list(ws_path["stages"])[0] == "parse"
+    assert "body arrival" not in ws_path["stages"] and list(ws_path["stages"])[:2] == ["message arrival (frames, unmasking)", "parse"]
     for p in timeline["paths"]:
         assert p["model_ms"] > 0 and p["span_ms"] > p["model_ms"] and p["client_ms"] > p["span_ms"]
         assert all(v >= 0 for v in p["stages"].values())
@@ -95,6 +95,7 @@ def test_the_page_gets_its_section_and_keeps_the_rest(smoke):
     assert overhead.STREAM_NOTE in text
     assert "Throughput under load, each step's server: 2 websocket sessions at once" in text
     assert "| stage | HTTP, jpeg | websocket, jpeg |" in text and "| body arrival | " in text
+    assert "right after its thread slept" in text and doc["machine"]["wake"]["hot_us"] > 0
     assert doc["command"] in text
 
 
@@ -247,3 +248,25 @@ def test_the_load_is_compared_step_by_step_and_higher_is_better():
     assert verdicts == {("digest_while_running", "inline_parse"): "within noise",
                         ("inline_decode_threads", "digest_while_running"): "lower",
                         ("inline_decode_threads", "inline_parse"): "lower"}
+
+
+def test_the_wake_probe_times_the_same_work_after_each_sleep_and_back_to_back():
+    slept: list[float] = []
+    now = [0.0]
+    state = {"woke": False}
+
+    def sleep(s: float) -> None:
+        slept.append(s)
+        state["woke"] = True
+
+    def clock() -> float:  # the work takes 10 us on a busy core, 30 us on the first timing after a sleep
+        if state.get("started"):
+            now[0] += 30e-6 if state["woke"] else 10e-6
+            state["woke"] = False
+        state["started"] = not state.get("started", False)
+        return now[0]
+
+    wake = overhead.wake_probe(0.023, repeats=5, clock=clock, sleep=sleep)
+    assert slept == [0.023] * 5
+    assert wake["hot_us"] == pytest.approx(10.0) and wake["after_idle_us"] == pytest.approx(30.0)
+    assert wake["ratio"] == pytest.approx(3.0) and wake["idle_ms"] == pytest.approx(23.0)
