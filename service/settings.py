@@ -138,7 +138,7 @@ class Settings(BaseSettings):
     http_parser: Literal["httptools", "h11"] = Field(
         "httptools",
         description="the HTTP/1.1 parser under the connection bounds: httptools (llhttp, in C) or h11 (pure Python, "
-        "slower by about 0.3 ms a request); both give the same refusals",
+        "slower by 0.2 to 0.4 ms a request here); both give the same refusals",
     )
     header_timeout_s: float = Field(
         5.0, gt=0, description="a request head not complete this long after the connection opened (or its first byte) gets 408 and is closed"

@@ -144,8 +144,9 @@ def test_an_oversized_websocket_message_closes_the_stream_not_the_session(server
     with connect(url, max_size=2**26) as ws:
         ws.send(json.dumps(frame_json(frames[0], warp_model.cameras)))
         assert "error" not in json.loads(ws.recv(timeout=60))
-        ws.send("x" * 2_100_000)
         with pytest.raises(ConnectionClosed) as info:
+            # the service may close while the message is still going out (the send raises), or once it is out
+            ws.send("x" * 2_100_000)
             ws.recv(timeout=60)
         assert info.value.rcvd.code == 1009
     with connect(url, max_size=2**26) as ws:
