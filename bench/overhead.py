@@ -403,7 +403,6 @@ def measure_timeline(cfg: OverheadConfig, wire: dict[str, list[Any]], warm: list
     latency and of the model's time (each session's first frame excluded)."""
     import tempfile
 
-    from bench.serve_timeline import STAGES
     from resworld_fleet.process import ServerProcess
 
     settings = {"RESWORLD_INTRA_OP_THREADS": str(cfg.threads)}  # the shipped defaults otherwise
@@ -438,8 +437,7 @@ def measure_timeline(cfg: OverheadConfig, wire: dict[str, list[Any]], warm: list
                 if len(lines) != len(rows):
                     raise RuntimeError(f"timeline: {len(lines)} marked replies for the {len(rows)} frames of {session_id}")
                 frames += [(q, m) for q, m in zip(rows[1:], lines[1:])]
-            stages = [stage for _, _, stage in STAGES if stage in frames[0][1]["stages"]]
-            stages = list(dict.fromkeys(stages))
+            stages = list(frames[0][1]["stages"])  # in the launcher's order (bench.serve_timeline.STAGES)
             paths.append({
                 "transport": transport,
                 "image_format": image_format,
@@ -854,7 +852,7 @@ def timeline_markdown(timeline: dict[str, Any]) -> list[str]:
         "|---|" + "---|" * len(paths),
     ]
     for stage in stages:
-        lines.append(f"| {stage} | " + " | ".join(_f(p["stages"].get(stage)) if stage in p["stages"] else "-" for p in paths) + " |")
+        lines.append(f"| {stage} | " + " | ".join(_f(p["stages"][stage]) if stage in p["stages"] else "-" for p in paths) + " |")
     for key, label in (("model_ms", "model (image + bev + head)"), ("server_ms", "**in the server** (span - model)"),
                        ("exchange_ms", "**exchange and client**"), ("overhead_ms", "**overhead** (client - model)"),
                        ("client_ms", "client latency")):

@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import argparse
 import functools
+import inspect
 import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 RUN = "batch assembly and outputs (run - model)"
 # (mark before, mark after, stage): a stage is the time between two marks; a transport uses the stages whose marks it sets
@@ -79,7 +80,7 @@ class Timeline:
     def around(self, owner: Any, name: str, before: str | None, after: str | None) -> None:
         """Mark ``before`` when ``owner.name`` is called and ``after`` when it returns (async or not)."""
         inner = getattr(owner, name)
-        if _is_async(inner):
+        if inspect.iscoroutinefunction(inner):
             @functools.wraps(inner)
             async def wrapped(*args: Any, **kwargs: Any) -> Any:
                 if before:
@@ -100,12 +101,6 @@ class Timeline:
                     if after:
                         self.mark(after)
         setattr(owner, name, wrapped)
-
-
-def _is_async(f: Callable[..., Any]) -> bool:
-    import inspect
-
-    return inspect.iscoroutinefunction(f)
 
 
 def instrument(timeline: Timeline) -> None:

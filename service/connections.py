@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from typing import Any
+from typing import Any, Callable
 
 import h11
 import httptools
@@ -127,6 +127,9 @@ class _Bounds:
     transport: asyncio.Transport
     client: tuple[str, int] | None
     head_timer: asyncio.TimerHandle | None = None
+    # each protocol's own: True while a request head has begun (or none has yet on a new connection) and is not
+    # complete, from its parser's state
+    _head_incomplete: Callable[[], bool]
 
     def _admit(self, transport: asyncio.Transport) -> bool:
         """Count the new connection, or refuse it (503, closed) past a cap; arms the deadline of its first head."""
@@ -141,11 +144,6 @@ class _Bounds:
         self.open_connections.add(client, transport)
         self._arm_head_timer()
         return True
-
-    def _head_incomplete(self) -> bool:
-        """True while a request head has begun (or none has yet on a new connection) and is not complete: each
-        protocol answers from its parser's state."""
-        raise NotImplementedError
 
     def _arm_head_timer(self) -> None:
         if self.head_timer is None:
