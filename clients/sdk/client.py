@@ -49,11 +49,14 @@ from .wire import (
 DEFAULT_URL = "http://127.0.0.1:8000"
 REQUEST_ID_HEADER = "X-Request-ID"
 SESSION_HEADER = "X-Session-Id"  # the routing key of a consistent-hash router in front of replicas
-# Sent once more when the connection closes before any response (httpx.RemoteProtocolError): a kept-alive
-# connection that the server, or a router reloading gracefully, closed just as the request went out. Safe for
-# these: GET reads, and a re-sent plan frame is answered as a replay of the first. Not DELETE (a repeat of one
-# that ran would answer 404).
+# Sent once more when the connection closes before any response: a kept-alive connection that the server, or a
+# router reloading gracefully, closed just as the request went out. A close seen cleanly is
+# httpx.RemoteProtocolError; one that arrived while request bytes were still unread on the other side is a reset,
+# httpx.ReadError or httpx.WriteError. Safe for these methods: GET reads, and a re-sent plan frame is answered as a
+# replay of the first (or planned afresh when the first was never committed). Not DELETE (a repeat of one that ran
+# would answer 404).
 RESENT_ON_CLOSE = frozenset({"GET", "POST"})
+CLOSED_BEFORE_REPLY = (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
 
 
 class _Base:
@@ -164,7 +167,7 @@ class ResWorldClient(_Base):
         while True:
             try:
                 response = self._http.request(method, path, **kwargs)
-            except httpx.RemoteProtocolError:
+            except CLOSED_BEFORE_REPLY:
                 if resent or method not in RESENT_ON_CLOSE:
                     raise
                 resent = True
@@ -280,7 +283,7 @@ class AsyncResWorldClient(_Base):
         while True:
             try:
                 response = await self._http.request(method, path, **kwargs)
-            except httpx.RemoteProtocolError:
+            except CLOSED_BEFORE_REPLY:
                 if resent or method not in RESENT_ON_CLOSE:
                     raise
                 resent = True

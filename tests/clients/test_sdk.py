@@ -217,9 +217,10 @@ def test_retry_honours_retry_after():
     assert sleeps == [2.0, 1.0] and len(calls) == 3
 
 
-def test_a_connection_closed_before_any_reply_is_sent_once_more_except_a_delete():
-    """A kept-alive connection closed as the request went out (a router's graceful reload): GET and POST are
-    sent again once, with no wait; a second close, or a DELETE's first, reaches the caller."""
+@pytest.mark.parametrize("closed", [httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError])
+def test_a_connection_closed_before_any_reply_is_sent_once_more_except_a_delete(closed):
+    """A kept-alive connection closed as the request went out (a router's graceful reload), cleanly or with a
+    reset: GET and POST are sent again once, with no wait; a second close, or a DELETE's first, reaches the caller."""
     calls: list[str] = []
     closes = {"n": 1}
 
@@ -227,18 +228,18 @@ def test_a_connection_closed_before_any_reply_is_sent_once_more_except_a_delete(
         calls.append(request.method)
         if closes["n"] > 0:
             closes["n"] -= 1
-            raise httpx.RemoteProtocolError("Server disconnected without sending a response.", request=request)
+            raise closed("Server disconnected without sending a response.", request=request)
         return httpx.Response(200, json={"status": "ok"})
 
     sleeps: list[float] = []
     with ResWorldClient("http://127.0.0.1:1", transport=httpx.MockTransport(handler), sleep=sleeps.append) as client:
         assert client.healthz().status == "ok" and calls == ["GET", "GET"] and sleeps == []
         closes["n"], calls[:] = 2, []
-        with pytest.raises(httpx.RemoteProtocolError):
+        with pytest.raises(closed):
             client.healthz()
         assert calls == ["GET", "GET"]
         closes["n"], calls[:] = 1, []
-        with pytest.raises(httpx.RemoteProtocolError):
+        with pytest.raises(closed):
             client.request("DELETE", "/v1/sessions/s")
         assert calls == ["DELETE"]
 
